@@ -1,0 +1,1 @@
+"""physhmr.policies"""
