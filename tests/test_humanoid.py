@@ -1,0 +1,242 @@
+"""The MuJoCo humanoid and ShadowSim: structure, stability, tracking, vectorisation."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from physhmr.sim import humanoid, skeleton as sk
+from physhmr.sim.physics_spec import PHYSICS_SPEC, PhysicsSpec
+from physhmr.sim.rotations import quat_from_xyz, quat_mul
+from physhmr.sim.shadow import ShadowSim, VecShadowSim, pd_targets_for_trajectory
+
+
+@pytest.fixture(scope="module")
+def model():
+    return humanoid.build_model()
+
+
+def test_structure(model):
+    assert model.nbody == 25  # world + 24
+    assert [model.body(i).name for i in range(1, 25)] == list(sk.BODY_NAMES)
+    assert model.nu == 69 and model.njnt == 1 + 69
+    assert model.jnt_type[0] == mujoco.mjtJoint.mjJNT_FREE
+    assert [model.actuator(i).name for i in range(69)] == list(sk.HINGE_NAMES)
+    assert sorted(model.site(i).name for i in range(model.nsite)) == sorted(sk.SITE_NAMES)
+    assert [model.site(i).name for i in humanoid.site_ids(model)] == list(sk.SITE_NAMES)
+    assert model.nsite == 19
+    # gains, torque limits, armature straight from the table
+    np.testing.assert_allclose(model.actuator_gainprm[:, 0], sk.HINGE_KP)
+    np.testing.assert_allclose(-model.actuator_biasprm[:, 2], sk.HINGE_KD)
+    np.testing.assert_allclose(model.actuator_forcerange[:, 1], sk.HINGE_TORQUE)
+    np.testing.assert_allclose(model.dof_armature[6:], PHYSICS_SPEC.armature)
+    np.testing.assert_allclose(model.jnt_range[1:], sk.HINGE_LIMITS)
+    assert abs(model.body_mass.sum() - 72.0) < 1.0
+    assert abs(model.opt.timestep - PHYSICS_SPEC.timestep) < 1e-12
+    assert model.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+
+
+def test_every_body_collides_with_floor_not_itself(model):
+    floor = model.geom("floor").id
+    for g in range(model.ngeom):
+        if g == floor:
+            continue
+        assert model.geom_contype[g] & model.geom_conaffinity[floor]
+        assert not (model.geom_contype[g] & model.geom_conaffinity[g])  # self-collision off
+
+
+def test_self_collision_option():
+    m = humanoid.build_model(PhysicsSpec(self_collision=True))
+    assert all(m.geom_conaffinity[g] for g in range(m.ngeom))
+
+
+def test_mujoco_hinge_composition_matches_intrinsic_xyz(model):
+    d = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    h = rng.uniform(-0.8, 0.8, 69)
+    d.qpos[7:] = h
+    mujoco.mj_kinematics(model, d)
+    lq = quat_from_xyz(h.reshape(23, 3))
+    for j, b in enumerate(sk.JOINT_BODIES):
+        bid = model.body(b).id
+        parent = model.body_parentid[bid]
+        want = quat_mul(d.xquat[parent], lq[j])
+        got = d.xquat[bid]
+        assert min(np.abs(got - want).max(), np.abs(got + want).max()) < 1e-9, b
+
+
+def test_zero_shape_offsets_are_design_numbers(model):
+    # L_Knee offset from DESIGN.md, SMPL (0.0343, -0.3752, -0.0045) -> Z-up (-0.0045, 0.0343, -0.3752)
+    np.testing.assert_allclose(model.body_pos[model.body("L_Knee").id], [-0.0045, 0.0343, -0.3752])
+    np.testing.assert_allclose(model.body_pos[model.body("R_Elbow").id], [-0.0214, -0.2537, -0.0133])
+
+
+def test_standing_pose_holds_10s_and_no_applied_forces():
+    sim = ShadowSim()
+    sim.standing()
+    start = sim.root_pos[0].copy()
+    for _ in range(300):
+        assert not sim.step1(np.zeros(69))
+        assert sim.applied_forces_max == 0.0
+        assert not sim.fallen()[0]
+    end = sim.root_pos[0]
+    assert end[2] > 0.85
+    assert np.linalg.norm(end[:2] - start[:2]) < 0.1
+
+
+def test_drop_from_1m_lands_finite():
+    sim = ShadowSim()
+    sim.reset_pose([0, 0, sk.standing_height() + 1.0], [1, 0, 0, 0], np.zeros(69))
+    zmin = 10.0
+    for _ in range(150):
+        assert not sim.step1(np.zeros(69))
+        zmin = min(zmin, float(sim.body_pos[0, :, 2].min()))
+    assert np.all(np.isfinite(sim.qpos))
+    assert zmin > -0.03  # nothing sinks through the floor
+    assert np.linalg.norm(sim.qvel[0]) < 5.0  # settled, not exploding
+
+
+def _settle_time(y, dt, target, band=0.02):
+    err = np.abs(y - target) > band * abs(target)
+    idx = np.nonzero(err)[0]
+    return (idx[-1] + 1) * dt if len(idx) else 0.0
+
+
+_CLASSES = ["L_Hip_y", "L_Knee_y", "L_Ankle_y", "L_Toe_y", "Torso_y", "Neck_y", "Head_y", "L_Thorax_z",
+            "L_Shoulder_z", "L_Elbow_z", "L_Wrist_z", "L_Hand_z"]
+
+
+def _step_response(physics: PhysicsSpec, hinge: str, T=1.5, step=0.3):
+    m = humanoid.build_model(physics, fixed_root=True, floor=False)
+    m.opt.gravity[:] = 0.0
+    d = mujoco.MjData(m)
+    j = sk.HINGE_NAMES.index(hinge)
+    d.ctrl[j] = step
+    n = int(round(T / m.opt.timestep))
+    ys = np.empty(n)
+    for i in range(n):
+        mujoco.mj_step(m, d)
+        ys[i] = d.qpos[j]
+    return ys, m.opt.timestep
+
+
+@pytest.mark.parametrize("hinge", _CLASSES)
+def test_step_response_matches_continuous_pd(hinge):
+    ys, dt = _step_response(PHYSICS_SPEC, hinge)
+    # "continuous" PD: the same model integrated with RK4 at 1e-4 s (explicit damping)
+    ref_spec = PhysicsSpec(substeps=int(round(1.0 / (60 * 1e-4))), integrator="rk4")
+    yr, dtr = _step_response(ref_spec, hinge)
+    ts, tr = _settle_time(ys, dt, 0.3), _settle_time(yr, dtr, 0.3)
+    assert tr > 0.0
+    assert abs(ts - tr) <= 0.2 * tr, (hinge, ts, tr)
+    assert abs(ys[-1] - 0.3) < 0.006
+
+
+def _walk_hinges(T: int, fps: float = 30.0) -> np.ndarray:
+    """A walking-like hinge trajectory (1 Hz gait) for the welded-root tracking test."""
+    t = np.arange(T) / fps
+    h = np.zeros((T, 69))
+    w = 2 * np.pi * 1.0
+
+    def set_(name, v):
+        h[:, sk.HINGE_NAMES.index(name)] = v
+
+    set_("L_Hip_y", -0.45 * np.sin(w * t))
+    set_("R_Hip_y", 0.45 * np.sin(w * t))
+    set_("L_Knee_y", 0.55 * np.clip(np.sin(w * t + 1.2), 0, None) + 0.1)
+    set_("R_Knee_y", 0.55 * np.clip(np.sin(w * t + 1.2 + np.pi), 0, None) + 0.1)
+    set_("L_Ankle_y", 0.2 * np.sin(w * t + 0.5))
+    set_("R_Ankle_y", -0.2 * np.sin(w * t + 0.5))
+    set_("L_Shoulder_x", 1.2 * np.ones(T))  # arms down from the T-pose
+    set_("R_Shoulder_x", -1.2 * np.ones(T))
+    set_("L_Shoulder_y", 0.35 * np.sin(w * t))
+    set_("R_Shoulder_y", -0.35 * np.sin(w * t))
+    set_("L_Elbow_z", 0.4 + 0.2 * np.sin(w * t))
+    set_("R_Elbow_z", -0.4 - 0.2 * np.sin(w * t))
+    set_("Torso_z", 0.08 * np.sin(w * t))
+    return h
+
+
+def test_welded_walk_tracks_hinges_within_5deg():
+    m = humanoid.build_model(fixed_root=True, floor=False)
+    d = mujoco.MjData(m)
+    ref = _walk_hinges(150)
+    d.qpos[:] = ref[0]
+    nsub = PHYSICS_SPEC.steps_per_control
+    targets = pd_targets_for_trajectory(ref, 30.0)
+    got = np.empty_like(ref)
+    got[0] = d.qpos
+    for t in range(len(ref) - 1):
+        d.ctrl[:] = targets[t]  # aims at frame t + 1
+        for _ in range(nsub):
+            mujoco.mj_step(m, d)
+        got[t + 1] = d.qpos
+    rms = np.sqrt(np.mean((got - ref) ** 2, axis=0))
+    moving = np.ptp(ref, axis=0) > 0
+    assert np.rad2deg(rms[moving]).max() < 5.0, dict(zip(np.array(sk.HINGE_NAMES)[moving], np.rad2deg(rms[moving]).round(2)))
+
+
+def test_vectorised_equals_single_and_is_deterministic():
+    rng = np.random.default_rng(3)
+    n = 4
+    root = np.array([[0, 0, sk.standing_height() + 0.05]] * n)
+    quat = np.array([[1.0, 0, 0, 0]] * n)
+    h0 = rng.uniform(-0.2, 0.2, (n, 69))
+    acts = rng.uniform(-0.3, 0.3, (20, n, 69))
+    v = VecShadowSim(n, nthread=2)
+    v.reset(None, root, quat, h0)
+    for a in acts:
+        v.step_actions(a)
+    singles = []
+    for i in range(n):
+        s = ShadowSim()
+        s.reset_pose(root[i], quat[i], h0[i])
+        for a in acts:
+            s.step_actions(a[i:i + 1])
+        singles.append(s.qpos[0])
+    np.testing.assert_array_equal(v.qpos, np.stack(singles))
+    v2 = VecShadowSim(n, nthread=1)
+    v2.reset(None, root, quat, h0)
+    for a in acts:
+        v2.step_actions(a)
+    np.testing.assert_array_equal(v.qpos, v2.qpos)
+    np.testing.assert_array_equal(v.body_vel, v2.body_vel)
+
+
+def test_partial_step_and_reset_ids():
+    v = VecShadowSim(3)
+    v.reset(None, [0, 0, sk.standing_height()], [1, 0, 0, 0], np.zeros(69))
+    q0 = v.qpos
+    v.step(np.full((1, 69), 0.1), ids=[1])
+    q1 = v.qpos
+    np.testing.assert_array_equal(q1[0], q0[0])
+    assert not np.array_equal(q1[1], q0[1])
+    with pytest.raises(ValueError, match="targets shape"):
+        v.step(np.zeros((2, 69)), ids=[1])
+    with pytest.raises(ValueError, match="non-finite"):
+        v.step(np.full((3, 69), np.nan))
+
+
+def test_divergence_is_reported():
+    v = VecShadowSim(2)
+    t = np.zeros((2, 69))
+    t[0] = 1e9
+    div = v.step(t)
+    assert div.tolist() == [True, False]
+    assert v.step(np.zeros((2, 69))).tolist() == [False, False]
+
+
+def test_body_velocity_sensors_match_finite_differences():
+    sim = ShadowSim()
+    sim.reset_pose([0, 0, 1.5], [1, 0, 0, 0], np.zeros(69))
+    tgt = np.zeros((1, 69))
+    tgt[0, sk.HINGE_NAMES.index("L_Shoulder_y")] = 0.8
+    p0 = sim.body_pos
+    sim.step(tgt)
+    p1 = sim.body_pos
+    v1 = sim.body_vel
+    sim.step(tgt)
+    p2 = sim.body_pos
+    fd = (p2 - p0) / (2 * sim.dt)
+    assert np.abs(fd - v1).max() < 0.15 * max(1.0, np.abs(v1).max())
