@@ -5,12 +5,22 @@ a runtime on another (policies/bundle.py).
 
 Choice (measured in tests/test_humanoid.py and bench/sim.py): MuJoCo's ``implicitfast``
 integrator with the PD damping as the position actuator's ``kv`` (so the damping is integrated
-implicitly inside ``mj_step``), armature 0.01 on every hinge as DESIGN.md gives it, and four
-``mj_step`` substeps of 1/240 s per 1/60 s physics tick (eight per 1/30 s control step).
-Measured: at 1/120 s (two substeps) the PD-held standing pose rocks on its foot boxes and
-falls within 10 s (pyramidal and elliptic cones, 10 or 20 solver iterations); at 1/240 s it
-stands for 15 s from five perturbed starts and lands a 1 m drop upright.  One substep at
-1/60 s is unstable outright.
+implicitly inside ``mj_step``), armature 0.02 on every hinge (PHC's Isaac Gym value; DESIGN.md's
+table says 0.01) and four ``mj_step`` substeps of 1/240 s per 1/60 s physics tick (eight per
+1/30 s control step).  Measured on 32 humanoids driven by random targets (±0.3 action units
+re-drawn every control step, 150 steps), and on a PD-held standing pose:
+
+| substeps × armature | diverged sims | stands 10 s | control steps/s (32 envs, 2 threads) |
+|---|---:|---|---:|
+| 2 × 0.01 | many | no (rocks on its feet, falls) | — |
+| 4 × 0.01 | 142 | yes | ~2.9 k |
+| 1 × 0.02 | 598 | no | ~6.5 k |
+| 2 × 0.02 | 277 | yes | ~4.8 k |
+| **4 × 0.02** | **0** | **yes, and lands a 1 m drop** | **~2.9 k** |
+
+The divergences at armature 0.01 come from the spine chain (Torso/Spine/Chest at kp 1000
+under torque-limited steps), not from contacts (they happen without a floor too).  The step
+responses stay within 20 % of continuous PD on the design's 0.01-armature model (tested).
 """
 
 from __future__ import annotations
@@ -34,7 +44,7 @@ class PhysicsSpec:
     cone: str = "pyramidal"
     friction: float = 1.0
     """Sliding friction of the floor (and of body geoms, which MuJoCo combines by max)."""
-    armature: float = 0.01
+    armature: float = 0.02
     self_collision: bool = False
     gravity: float = -9.81
 

@@ -124,8 +124,8 @@ def _step_response(physics: PhysicsSpec, hinge: str, T=1.5, step=0.3):
 @pytest.mark.parametrize("hinge", _CLASSES)
 def test_step_response_matches_continuous_pd(hinge):
     ys, dt = _step_response(PHYSICS_SPEC, hinge)
-    # "continuous" PD: the same model integrated with RK4 at 1e-4 s (explicit damping)
-    ref_spec = PhysicsSpec(substeps=int(round(1.0 / (60 * 1e-4))), integrator="rk4")
+    # "continuous" PD: the design's model (armature 0.01) integrated with RK4 at 1e-4 s
+    ref_spec = PhysicsSpec(substeps=int(round(1.0 / (60 * 1e-4))), integrator="rk4", armature=sk.ARMATURE)
     yr, dtr = _step_response(ref_spec, hinge)
     ts, tr = _settle_time(ys, dt, 0.3), _settle_time(yr, dtr, 0.3)
     assert tr > 0.0
@@ -240,3 +240,14 @@ def test_body_velocity_sensors_match_finite_differences():
     p2 = sim.body_pos
     fd = (p2 - p0) / (2 * sim.dt)
     assert np.abs(fd - v1).max() < 0.15 * max(1.0, np.abs(v1).max())
+
+
+def test_random_targets_never_diverge():
+    """Exploration-like abuse: random ±0.3 action-unit targets re-drawn every control step."""
+    rng = np.random.default_rng(0)
+    v = VecShadowSim(16, nthread=2)
+    for ep in range(2):
+        v.reset(None, [0, 0, sk.standing_height()], [1, 0, 0, 0], np.zeros(69))
+        for _ in range(40):
+            assert not v.step_actions(rng.uniform(-0.3, 0.3, (16, 69))).any()
+    assert np.all(np.isfinite(v.qpos))
