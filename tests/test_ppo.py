@@ -1,0 +1,75 @@
+"""PPO pieces with hand-computed numbers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from physhmr.training.config import PPOConfig  # noqa: E402
+from physhmr.training.ppo import PPO, ActorCritic, RunningNorm, compute_gae  # noqa: E402
+
+
+def test_gae_hand_computed():
+    # T=3, one env, gamma=0.5, lam=0.5; episode ends (real termination) after step 1.
+    r = torch.tensor([[1.0], [2.0], [3.0]])
+    v = torch.tensor([[0.5], [1.0], [2.0]])
+    d = torch.tensor([[0.0], [1.0], [0.0]])
+    last = torch.tensor([4.0])
+    ret, adv = compute_gae(r, v, d, last, gamma=0.5, lam=0.5)
+    # t=2: delta = 3 + 0.5*4 - 2 = 3            adv2 = 3
+    # t=1: delta = 2 + 0 - 1 = 1 (terminal)     adv1 = 1
+    # t=0: delta = 1 + 0.5*1.0 - 0.5 = 1.0      adv0 = 1 + 0.25*1 = 1.25
+    np.testing.assert_allclose(adv[:, 0].numpy(), [1.25, 1.0, 3.0])
+    np.testing.assert_allclose(ret[:, 0].numpy(), [1.75, 2.0, 5.0])
+
+
+def test_time_out_bootstraps_value():
+    cfg = PPOConfig(horizon=1, gamma=0.9)
+    m = ActorCritic(3, 2, cfg)
+    p = PPO(m, cfg, num_envs=2, obs_dim=3, act_dim=2)
+    obs = torch.zeros(2, 3)
+    term = torch.ones(2, 3)
+    a, lp, v = p.act(obs)
+    rew = torch.tensor([1.0, 1.0])
+    done = torch.tensor([True, True])
+    tout = torch.tensor([True, False])  # env 0 timed out, env 1 truly terminated
+    p.process_env_step(obs, a, lp, v, rew, done, tout, term)
+    with torch.no_grad():
+        vT = m.value(term[:1])[0]
+    assert float(p.storage.rewards[0, 0]) == pytest.approx(1.0 + 0.9 * float(vT), rel=1e-6)
+    assert float(p.storage.rewards[0, 1]) == pytest.approx(1.0)
+
+
+def test_running_norm_matches_numpy():
+    rng = np.random.default_rng(0)
+    n = RunningNorm(4, clip=100.0, eps=0.0)
+    xs = [rng.normal(3.0, 2.0, (50, 4)) for _ in range(5)]
+    for x in xs:
+        n.update(torch.from_numpy(x))
+    allx = np.concatenate(xs)
+    np.testing.assert_allclose(n.mean.numpy(), allx.mean(0), rtol=1e-4)
+    np.testing.assert_allclose(n.var.numpy(), allx.var(0), rtol=1e-3)
+    y = n(torch.from_numpy(allx[:3]).float()).numpy()
+    np.testing.assert_allclose(y, (allx[:3] - allx.mean(0)) / allx.std(0), rtol=1e-3, atol=1e-3)
+
+
+def test_update_improves_a_bandit():
+    """A 1-step task whose reward is -(a - 0.5)^2: PPO must move the mean action toward 0.5."""
+    torch.manual_seed(0)
+    cfg = PPOConfig(horizon=8, epochs=4, minibatches=2, log_std=-1.0, lr=3e-3, desired_kl=0.0,
+                    actor_hidden=[16], critic_hidden=[16])
+    m = ActorCritic(2, 1, cfg)
+    p = PPO(m, cfg, num_envs=32, obs_dim=2, act_dim=1)
+    obs = torch.ones(32, 2)
+    start = float(m.act_mean(obs[:1]).detach())
+    for _ in range(30):
+        for _ in range(cfg.horizon):
+            a, lp, v = p.act(obs)
+            r = -((a[:, 0] - 0.5) ** 2)
+            p.process_env_step(obs, a, lp, v, r, torch.ones(32, dtype=torch.bool), torch.zeros(32, dtype=torch.bool), obs)
+        p.compute_returns(obs)
+        p.update()
+    end = float(m.act_mean(obs[:1]).detach())
+    assert abs(end - 0.5) < 0.5 * abs(start - 0.5)

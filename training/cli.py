@@ -1,0 +1,148 @@
+"""``physhmr train|eval|plot|export`` subcommands (torch is imported only when a command needs it)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _overrides(items: list[str]) -> dict:
+    out: dict = {}
+    for item in items:
+        key, _, val = item.partition("=")
+        sec, _, fld = key.partition(".")
+        if not fld or not _:
+            raise SystemExit(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            v = json.loads(val)
+        except json.JSONDecodeError:
+            v = val
+        out.setdefault(sec, {})[fld] = v
+    return out
+
+
+def _train_teacher(args) -> int:
+    from .config import load_config
+    from .runner import TeacherRunner
+    cfg = load_config(args.config, _overrides(args.set))
+    runner = TeacherRunner(cfg, resume=args.resume)
+    row = runner.train()
+    print(f"checkpoint: {runner.checkpoint_path}\nlog: {runner.log_path}")
+    if row:
+        print(f"last iteration {row['iteration']}: reward {row['reward/total']}, success {row['episode/success']}, "
+              f"{row['steps']:,} steps")
+    if args.export:
+        from .export import export_teacher_bundle
+        export_teacher_bundle(runner.model, args.export, cfg, runner.steps, train_clips=runner.bank.names)
+        print(f"exported {args.export}")
+    return 0
+
+
+def _export_teacher(args) -> int:
+    import torch
+
+    from physhmr.sim import obs_spec, skeleton as sk
+
+    from .config import TeacherConfig, _merge
+    from .export import export_teacher_bundle, onnx_parity
+    from .ppo import ActorCritic
+    ck = torch.load(Path(args.run) / "checkpoint.pt", map_location="cpu", weights_only=False)
+    cfg = _merge(TeacherConfig(), ck["config"], "checkpoint.config")
+    model = ActorCritic(obs_spec.TEACHER.size, sk.NUM_HINGES, cfg.ppo)
+    model.load_state_dict(ck["model"])
+    metrics = {}
+    if args.metrics:
+        metrics = json.loads(Path(args.metrics).read_text())
+    folder = export_teacher_bundle(model, args.out, cfg, ck["steps"], metrics=metrics,
+                                   train_clips=ck.get("clip_names"))
+    err = onnx_parity(model, folder / "policy.onnx", obs_spec.TEACHER.size)
+    print(f"exported {folder} ({ck['steps']:,} steps); torch vs onnxruntime max |Δ| = {err:.2e}")
+    return 0
+
+
+def _eval_teacher(args) -> int:
+    import numpy as np
+
+    from physhmr.policies.bundle import load_bundle
+    from physhmr.sim.motion import MotionLibrary, read_split_file
+
+    from .config import EnvConfig
+    from .evaluate import evaluate, write_report
+    from .reference import ReferenceBank
+    from .runner import default_split_file, resolve
+
+    bundle = load_bundle(args.bundle, kind="teacher")
+    sess = bundle.session("policy", threads=args.threads)
+    res = bundle.manifest.get("residual", {})
+    env_cfg = EnvConfig(residual_base=res.get("base", "pd_ff"), action_scale=float(res.get("multiplier", 1.0)))
+    lib = MotionLibrary.load(resolve(args.library))
+    split = Path(args.split_file) if args.split_file else default_split_file()
+    test = {Path(n).stem for n in read_split_file(split)} if split.is_file() else set()
+    if args.split == "test":
+        clips = [c for c in lib if Path(c.name).stem in test]
+    else:
+        clips = [c for c in lib if Path(c.name).stem not in test]
+    if args.contents:
+        clips = [c for c in clips if str(c.meta.get("content", "")).startswith(tuple(args.contents))]
+    if args.max_clips:
+        clips = clips[:args.max_clips]
+    if not clips:
+        raise SystemExit(f"no {args.split} clips found in {args.library}")
+    bank = ReferenceBank.from_clips(clips)
+
+    def policy(obs):
+        return sess.run(None, {"obs": obs.astype(np.float32)})[0]
+
+    results = evaluate(bank, policy, env_cfg)
+    out = Path(args.out)
+    summ = write_report(results, out, f"Teacher on the {args.split} split ({len(results)} clips)")
+    print((out / "table.md").read_text())
+    print(json.dumps(summ["all"], indent=2))
+    return 0
+
+
+def _plot(args) -> int:
+    from .plots import plot_training_log
+    out = plot_training_log(args.log, args.out)
+    print(f"wrote {out}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    tr = sub.add_parser("train", help="train policies")
+    ts = tr.add_subparsers(dest="train_what", required=True, metavar="WHAT")
+    t = ts.add_parser("teacher", help="PPO motion-imitation teacher (resumable)")
+    t.add_argument("--config", default=None, help="TOML config (default: built-in defaults)")
+    t.add_argument("--resume", action="store_true", help="continue from <out_dir>/checkpoint.pt")
+    t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON", help="override a config field")
+    t.add_argument("--export", default=None, metavar="DIR", help="export the bundle here when done")
+    t.set_defaults(func=_train_teacher)
+
+    ex = sub.add_parser("export", help="export trained policies as bundles")
+    es = ex.add_subparsers(dest="export_what", required=True, metavar="WHAT")
+    e = es.add_parser("teacher", help="checkpoint -> ONNX bundle")
+    e.add_argument("--run", default="runs/teacher", help="run folder with checkpoint.pt")
+    e.add_argument("--out", default=str(REPO_ROOT / "policies" / "teacher"))
+    e.add_argument("--metrics", default=None, help="summary.json from `physhmr eval teacher` to embed")
+    e.set_defaults(func=_export_teacher)
+
+    ev = sub.add_parser("eval", help="evaluate policies")
+    vs = ev.add_subparsers(dest="eval_what", required=True, metavar="WHAT")
+    v = vs.add_parser("teacher", help="full clips, no early termination, mean action")
+    v.add_argument("--bundle", default=str(REPO_ROOT / "policies" / "teacher"))
+    v.add_argument("--library", default="data/bandai_lib.npz")
+    v.add_argument("--split", choices=["test", "train"], default="test")
+    v.add_argument("--split-file", default=None)
+    v.add_argument("--contents", nargs="*", default=None, help="content prefixes to keep (e.g. walk)")
+    v.add_argument("--max-clips", type=int, default=0)
+    v.add_argument("--threads", type=int, default=1)
+    v.add_argument("--out", default="runs/eval_teacher")
+    v.set_defaults(func=_eval_teacher)
+
+    p = sub.add_parser("plot", help="training curve PNG from a log.csv")
+    p.add_argument("log")
+    p.add_argument("--out", default=None, help="PNG path (default: beside the log)")
+    p.set_defaults(func=_plot)

@@ -1,0 +1,165 @@
+"""Typed configuration for teacher training (TOML-loadable). One docstring per field."""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+
+@dataclass
+class RewardConfig:
+    """PHC's imitation reward (DESIGN.md) plus the power penalty; every weight lives here."""
+
+    w_pos: float = 0.5
+    """Weight of exp(-k_pos * mean ||Δp||²) (mean over bodies and xyz)."""
+    k_pos: float = 100.0
+    w_rot: float = 0.3
+    """Weight of exp(-k_rot * mean Δθ²) (Δθ: per-body rotation-difference angle)."""
+    k_rot: float = 10.0
+    w_vel: float = 0.1
+    k_vel: float = 0.1
+    w_angvel: float = 0.1
+    k_angvel: float = 0.1
+    w_power: float = 0.0005
+    """Power penalty coefficient: reward -= w_power * Σ|τ·q̇| (PHC)."""
+
+
+@dataclass
+class EnvConfig:
+    num_envs: int = 64
+    """Humanoids simulated together per rank."""
+    nthread: int = 2
+    """Native threads for mujoco.batch stepping."""
+    episode_steps: int = 300
+    """Episode cap in control steps (10 s); reaching it is a time-out (bootstrapped)."""
+    termination_distance: float = 0.25
+    """Early termination when any body is farther than this from the reference (m)."""
+    residual_base: str = "pd_ff"
+    """Residual base target: "ref" = reference hinge angle; "pd_ff" = reference + (kd/kp)·q̇_ref
+    (the position-actuator form of PD with a velocity reference)."""
+    action_scale: float = 0.2
+    """Multiplier m on the skeleton's action scale for the residual (target = base + m·scale·a).
+    Measured: with the fixed log-std −2.9 and m = 1 the exploration noise alone (0.1–0.17 rad per
+    step) topples a standing humanoid in ~19 steps; m = 0.2 keeps it standing (tests/bench)."""
+    hard_negative: bool = True
+    """Sample clips in proportion to their recent failure rate (PHC's hard-negative mining)."""
+    hard_negative_floor: float = 0.05
+    """Every clip keeps at least this sampling weight relative to failure rate 1."""
+    hard_negative_ema: float = 0.2
+    curriculum: list[list[str]] = field(default_factory=lambda: [
+        ["walk"],
+        ["bow", "bye", "byebye", "guide", "respond", "call", "wave", "raise-up"],
+        ["run", "dash"],
+        ["punch", "kick", "slash", "dance"],
+    ])
+    """Content-name prefixes unlocked stage by stage (walk → gestures → run/dash → punch/kick/dance)."""
+    curriculum_success: float = 0.8
+    """Advance a stage when the rolling episode success on the unlocked clips reaches this."""
+    curriculum_min_iters: int = 50
+    """... and at least this many iterations were spent on the stage."""
+    init_noise: float = 0.0
+    """Std of Gaussian noise (rad) added to hinge angles at reference-state initialisation."""
+
+
+@dataclass
+class PPOConfig:
+    horizon: int = 32
+    """Control steps per env per iteration."""
+    epochs: int = 4
+    minibatches: int = 4
+    lr: float = 1e-4
+    """Initial Adam learning rate; adapted each minibatch toward ``desired_kl`` (rsl_rl's schedule)."""
+    desired_kl: float = 0.01
+    """Target KL per minibatch for the adaptive learning rate; 0 disables adaptation."""
+    lr_min: float = 1e-6
+    lr_max: float = 1e-3
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    value_clip: float = 0.2
+    value_coef: float = 2.0
+    bounds_coef: float = 10.0
+    """Penalty on action means outside [-1, 1] (PHC's bounds loss)."""
+    grad_clip: float = 50.0
+    log_std: float = -2.9
+    """Fixed action log-std (PHC)."""
+    actor_hidden: list[int] = field(default_factory=lambda: [512, 256])
+    critic_hidden: list[int] = field(default_factory=lambda: [512, 256])
+    obs_clip: float = 5.0
+    """Normalised observations are clipped to ±obs_clip."""
+    torch_threads: int = 1
+    """Threads for torch; 1 because 2 OpenMP threads collapse when the other core is busy (measured 4× slower)."""
+    critic_warmup_iters: int = 10
+    """Iterations at the start that update only the critic (the policy stays frozen)."""
+
+
+@dataclass
+class RunConfig:
+    out_dir: str = "runs/teacher"
+    seed: int = 0
+    total_steps: int = 100_000_000
+    """Planned sample budget (control steps, all ranks)."""
+    checkpoint_minutes: float = 5.0
+    library: str = "data/bandai_lib.npz"
+    """MotionLibrary npz (``physhmr motion import``); relative paths resolve against the repo root or CWD."""
+    split_file: str = ""
+    """test_split.txt; its clips are excluded from training. Empty: $PHYSHMR_SHARED/mocap/bandai-namco/test_split.txt."""
+    clip_filter: list[str] = field(default_factory=list)
+    """If non-empty, only clips whose content starts with one of these prefixes are used."""
+    max_clips: int = 0
+    """If > 0, use at most this many clips (smoke tests)."""
+    max_iters: int = 0
+    """If > 0, stop after this many iterations in this invocation."""
+    max_minutes: float = 0.0
+    """If > 0, stop (with a checkpoint) after this many minutes of wall time in this invocation."""
+
+
+@dataclass
+class TeacherConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _merge(dc, data: dict[str, Any], where: str):
+    names = {f.name: f for f in dataclasses.fields(dc)}
+    for k, v in data.items():
+        if k not in names:
+            raise ValueError(f"{where}: unknown field {k!r} (known: {', '.join(sorted(names))})")
+        cur = getattr(dc, k)
+        if dataclasses.is_dataclass(cur):
+            if not isinstance(v, dict):
+                raise ValueError(f"{where}.{k}: expected a table, got {type(v).__name__}")
+            _merge(cur, v, f"{where}.{k}")
+        else:
+            if isinstance(cur, bool) and not isinstance(v, bool):
+                raise ValueError(f"{where}.{k}: expected true/false, got {v!r}")
+            if isinstance(cur, (int, float)) and not isinstance(cur, bool) and not isinstance(v, (int, float)):
+                raise ValueError(f"{where}.{k}: expected a number, got {v!r}")
+            if isinstance(cur, float) and isinstance(v, int):
+                v = float(v)
+            setattr(dc, k, v)
+    return dc
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> TeacherConfig:
+    cfg = TeacherConfig()
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(f"config file not found: {p}")
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{p}: invalid TOML: {exc}") from None
+        _merge(cfg, data, str(p))
+    if overrides:
+        _merge(cfg, overrides, "overrides")
+    return cfg

@@ -1,0 +1,117 @@
+"""Teacher evaluation: every clip run in full, no early termination, with the mean action.
+
+A clip fails if its mean body error exceeds 0.5 m on any frame (PHC).  Reported: SR, MPJPE-G
+(global, mm), MPJPE (root-relative, mm), ACC (m/s²), VEL (mm/frame), per content and overall.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from physhmr.sim import metrics
+from physhmr.sim.observations import BodyState, teacher_obs
+
+from .config import EnvConfig, RewardConfig
+from .imitation_env import ImitationEnv
+from .reference import ReferenceBank
+
+
+@dataclass
+class ClipResult:
+    name: str
+    content: str
+    frames: int
+    success: bool
+    mpjpe_g: float
+    mpjpe: float
+    acc: float
+    vel: float
+    max_err_mm: float
+
+
+def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray], env_cfg: EnvConfig,
+                  clip_ids: np.ndarray | None = None, batch: int = 64, progress: bool = True):
+    """Run each clip from its first frame to its last; returns {clip: (sim body_pos (T,24,3))}."""
+    from tqdm import tqdm
+    clip_ids = np.arange(bank.num_clips) if clip_ids is None else np.asarray(clip_ids)
+    out = {}
+    chunks = [clip_ids[i:i + batch] for i in range(0, len(clip_ids), batch)]
+    bar = tqdm(total=int(bank.lengths[clip_ids].sum()), unit="frame", disable=not progress, desc="eval")
+    for chunk in chunks:
+        cfg = EnvConfig(**{**vars(env_cfg), "num_envs": len(chunk)})
+        env = ImitationEnv(bank, cfg, RewardConfig(), seed=0, clip_ids=chunk)
+        env.clip[:] = chunk
+        env.frame[:] = 0
+        g = bank.index(env.clip, env.frame)
+        env.sim.reset(None, bank.body_pos[g, 0], bank.body_quat[g, 0], bank.hinges[g],
+                      root_linvel=bank.body_vel[g, 0], root_angvel=bank.body_angvel[g, 0], hinge_vel=bank.dof_vel[g])
+        T = int(bank.lengths[chunk].max())
+        rec = np.zeros((len(chunk), T, 24, 3))
+        rec[:, 0] = env.sim.body_pos
+        for t in range(1, T):
+            obs = teacher_obs(BodyState.from_sim(env.sim), bank.state(env.next_ref_index()))
+            act = policy(obs)
+            env.sim.step(env.targets(act))
+            env.frame = np.minimum(env.frame + 1, bank.lengths[env.clip] - 1)
+            rec[:, t] = env.sim.body_pos
+            bar.update(int((t < bank.lengths[chunk]).sum()))
+        for i, c in enumerate(chunk):
+            out[int(c)] = rec[i, :bank.lengths[c]]
+    bar.close()
+    return out
+
+
+def evaluate(bank: ReferenceBank, policy, env_cfg: EnvConfig, clip_ids=None, fps: float = 30.0,
+             progress: bool = True) -> list[ClipResult]:
+    sims = rollout_clips(bank, policy, env_cfg, clip_ids, progress=progress)
+    results = []
+    for c, pred in sims.items():
+        s = bank.starts[c]
+        gt = bank.body_pos[s:s + bank.lengths[c]]
+        err = metrics.per_frame_global_error(pred, gt)
+        results.append(ClipResult(
+            name=bank.names[c], content=bank.contents[c], frames=len(gt),
+            success=bool(err.max() <= 500.0), mpjpe_g=float(err.mean()), mpjpe=metrics.mpjpe(pred, gt),
+            acc=metrics.accel_error(pred, gt, fps), vel=metrics.vel_error(pred, gt), max_err_mm=float(err.max())))
+    return results
+
+
+def summarize(results: list[ClipResult]) -> dict:
+    def agg(rs):
+        ok = [r for r in rs if r.success]
+        return {"clips": len(rs), "SR": float(np.mean([r.success for r in rs])) if rs else float("nan"),
+                "MPJPE-G": float(np.mean([r.mpjpe_g for r in ok])) if ok else float("nan"),
+                "MPJPE": float(np.mean([r.mpjpe for r in ok])) if ok else float("nan"),
+                "ACC": float(np.mean([r.acc for r in ok])) if ok else float("nan"),
+                "VEL": float(np.mean([r.vel for r in ok])) if ok else float("nan")}
+    by = defaultdict(list)
+    for r in results:
+        by[r.content or "?"].append(r)
+    return {"all": agg(results), "by_content": {k: agg(v) for k, v in sorted(by.items())}}
+
+
+def write_report(results: list[ClipResult], out_dir: str | Path, title: str) -> dict:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summ = summarize(results)
+    with open(out / "clips.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(vars(results[0]).keys()))
+        w.writeheader()
+        for r in results:
+            w.writerow(vars(r))
+    (out / "summary.json").write_text(json.dumps(summ, indent=2))
+    lines = [f"### {title}", "", "| content | clips | SR | MPJPE-G (mm) | MPJPE (mm) | ACC (m/s²) | VEL (mm/frame) |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    rows = list(summ["by_content"].items()) + [("**all**", summ["all"])]
+    for k, v in rows:
+        lines.append(f"| {k} | {v['clips']} | {100 * v['SR']:.1f} % | {v['MPJPE-G']:.1f} | {v['MPJPE']:.1f} | "
+                     f"{v['ACC']:.2f} | {v['VEL']:.2f} |")
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    return summ

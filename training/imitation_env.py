@@ -1,0 +1,151 @@
+"""Motion-imitation environment on the vectorised ShadowSim (PHC-style teacher task).
+
+Env contract (shapes for N = ``num_envs``):
+
+- ``reset() -> obs``: (N, 934) float32 teacher observation (self 358 ++ task 576).
+- ``step(actions (N, 69)) -> (obs, reward (N,), done (N,), info)`` where ``info`` has
+  ``time_outs`` (N,) bool — episodes cut by the cap or the clip's end, which the algorithm
+  bootstraps; ``terminal_obs`` (N, 934) — the observation reached before an auto-reset (valid
+  where ``done``); ``terms`` — each weighted reward term (N,); ``episodes`` — a list of finished
+  episodes (clip, length, failed, return).
+- Residual actions: target = base(ref_{t+1}) + m · ACTION_SCALE · clip(a, -1, 1).
+- Reference-state initialisation at random clip frames; early termination when any body is
+  farther than ``termination_distance`` from the reference; clips sampled toward failures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from physhmr.sim import skeleton as sk
+from physhmr.sim.observations import BodyState, teacher_obs
+from physhmr.sim.shadow import VecShadowSim
+
+from .config import EnvConfig, RewardConfig
+from .reference import ReferenceBank
+from .rewards import imitation_terms, max_body_distance
+
+_FF = sk.HINGE_KD / sk.HINGE_KP
+
+
+@dataclass
+class Episode:
+    clip: int
+    length: int
+    failed: bool
+    ret: float
+
+
+class ImitationEnv:
+    def __init__(self, bank: ReferenceBank, cfg: EnvConfig, reward: RewardConfig, seed: int = 0,
+                 clip_ids: np.ndarray | None = None):
+        self.bank = bank
+        self.cfg = cfg
+        self.reward_cfg = reward
+        self.n = cfg.num_envs
+        self.rng = np.random.default_rng(seed)
+        self.sim = VecShadowSim(self.n, nthread=cfg.nthread)
+        self.clip = np.zeros(self.n, np.int64)
+        self.frame = np.zeros(self.n, np.int64)
+        self.steps = np.zeros(self.n, np.int64)
+        self.ret = np.zeros(self.n)
+        self.fail_ema = np.full(bank.num_clips, 0.5)
+        self.set_active_clips(np.arange(bank.num_clips) if clip_ids is None else clip_ids)
+        self.scale = cfg.action_scale * sk.ACTION_SCALE
+
+    # ------------------------------------------------------------------ clip sampling
+    def set_active_clips(self, clip_ids: np.ndarray) -> None:
+        clip_ids = np.asarray(clip_ids, np.int64)
+        if clip_ids.size == 0:
+            raise ValueError("ImitationEnv: no clips selected for training")
+        self.active = clip_ids
+
+    def clip_weights(self) -> np.ndarray:
+        if self.cfg.hard_negative:
+            w = self.fail_ema[self.active] + self.cfg.hard_negative_floor
+        else:
+            w = np.ones(len(self.active))
+        return w / w.sum()
+
+    def _sample(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        clips = self.rng.choice(self.active, size=k, p=self.clip_weights())
+        frames = (self.rng.random(k) * (self.bank.lengths[clips] - 2)).astype(np.int64)
+        return clips, frames
+
+    # ------------------------------------------------------------------ reset / step
+    def _reset_envs(self, ids: np.ndarray) -> None:
+        if len(ids) == 0:
+            return
+        clips, frames = self._sample(len(ids))
+        self.clip[ids] = clips
+        self.frame[ids] = frames
+        self.steps[ids] = 0
+        self.ret[ids] = 0.0
+        g = self.bank.index(clips, frames)
+        hinges = self.bank.hinges[g]
+        if self.cfg.init_noise > 0:
+            hinges = hinges + self.rng.normal(0.0, self.cfg.init_noise, hinges.shape)
+        self.sim.reset(ids, self.bank.body_pos[g, 0], self.bank.body_quat[g, 0], hinges,
+                       root_linvel=self.bank.body_vel[g, 0], root_angvel=self.bank.body_angvel[g, 0],
+                       hinge_vel=self.bank.dof_vel[g])
+
+    def reset(self) -> np.ndarray:
+        self._reset_envs(np.arange(self.n))
+        return self.observe()
+
+    def sim_state(self) -> BodyState:
+        return BodyState.from_sim(self.sim)
+
+    def next_ref_index(self) -> np.ndarray:
+        return self.bank.index(self.clip, self.frame + 1)
+
+    def observe(self) -> np.ndarray:
+        return teacher_obs(self.sim_state(), self.bank.state(self.next_ref_index()))
+
+    def base_targets(self) -> np.ndarray:
+        g = self.next_ref_index()
+        base = self.bank.hinges[g]
+        if self.cfg.residual_base == "pd_ff":
+            base = base + _FF * self.bank.dof_vel[g]
+        elif self.cfg.residual_base != "ref":
+            raise ValueError(f"env.residual_base must be 'ref' or 'pd_ff', got {self.cfg.residual_base!r}")
+        return base
+
+    def targets(self, actions: np.ndarray) -> np.ndarray:
+        """Absolute PD targets for residual actions (what a student distils)."""
+        return self.base_targets() + self.scale * np.clip(actions, -1.0, 1.0)
+
+    def step(self, actions: np.ndarray):
+        actions = np.asarray(actions, np.float64)
+        if not np.all(np.isfinite(actions)):
+            raise FloatingPointError("ImitationEnv.step: policy produced non-finite actions")
+        diverged = self.sim.step(self.targets(actions))
+        self.frame += 1
+        self.steps += 1
+        g = self.bank.index(self.clip, self.frame)
+        sim, ref = self.sim_state(), self.bank.state(g)
+        terms = imitation_terms(sim, ref, self.sim.power(), self.reward_cfg)
+        reward = sum(terms.values())
+        reward = np.where(diverged, 0.0, reward)
+        terminated = (max_body_distance(sim, ref) > self.cfg.termination_distance) | diverged
+        clip_end = self.frame >= self.bank.lengths[self.clip] - 1
+        time_out = ((self.steps >= self.cfg.episode_steps) | clip_end) & ~terminated
+        done = terminated | time_out
+        self.ret += reward
+        info = {"time_outs": time_out, "terms": terms, "episodes": [], "diverged": int(diverged.sum())}
+        terminal_obs = None
+        if done.any():
+            terminal_obs = self.observe()  # before reset: bootstrapping target for time-outs
+            ids = np.nonzero(done)[0]
+            a = self.cfg.hard_negative_ema
+            for i in ids:
+                c = int(self.clip[i])
+                failed = bool(terminated[i])
+                info["episodes"].append(Episode(c, int(self.steps[i]), failed, float(self.ret[i])))
+                self.fail_ema[c] = (1 - a) * self.fail_ema[c] + a * float(failed)
+            self._reset_envs(ids)
+        obs = self.observe()
+        info["terminal_obs"] = terminal_obs if terminal_obs is not None else obs
+        return obs, reward.astype(np.float32), done, info

@@ -1,0 +1,273 @@
+"""PPO (torch): model, rollout storage, and the algorithm (act → process_env_step → compute_returns → update).
+
+- GAE with bootstrapping on time-outs: at a time-out the env's terminal observation's value is
+  added as γ·V(s_T) to that step's reward, and the trace is then cut like any episode end; only a
+  real termination contributes no future value.
+- Running observation normalisation (``RunningNorm``, all-reduced across ranks under DDP).
+- Clipped surrogate (clip 0.2), clipped value loss, bounds loss on means outside [-1, 1],
+  gradient-norm clipping at 50, fixed log-std.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from .config import PPOConfig
+
+
+def _dist() -> bool:
+    return dist.is_available() and dist.is_initialized()
+
+
+class RunningNorm(nn.Module):
+    """Running mean/variance of observations (parallel Welford), applied with clipping."""
+
+    def __init__(self, size: int, clip: float = 5.0, eps: float = 1e-5):
+        super().__init__()
+        self.clip = clip
+        self.eps = eps
+        self.register_buffer("mean", torch.zeros(size, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(size, dtype=torch.float64))
+        self.register_buffer("count", torch.tensor(1e-4, dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.detach().to(torch.float64).reshape(-1, self.mean.numel())
+        n = torch.tensor(float(x.shape[0]), dtype=torch.float64)
+        s = x.sum(0)
+        ss = (x * x).sum(0)
+        if _dist():
+            buf = torch.cat([n.reshape(1), s, ss])
+            dist.all_reduce(buf)
+            n, s, ss = buf[0], buf[1:1 + s.numel()], buf[1 + s.numel():]
+        bmean = s / n
+        bvar = torch.clamp(ss / n - bmean * bmean, min=0.0)
+        tot = self.count + n
+        delta = bmean - self.mean
+        self.mean += delta * n / tot
+        m2 = self.var * self.count + bvar * n + delta * delta * self.count * n / tot
+        self.var.copy_(m2 / tot)
+        self.count.copy_(tot)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        m = self.mean.to(x.dtype)
+        s = torch.sqrt(self.var.to(x.dtype) + self.eps)
+        return torch.clamp((x - m) / s, -self.clip, self.clip)
+
+
+def mlp(inp: int, hidden: list[int], out: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    d = inp
+    for h in hidden:
+        layers += [nn.Linear(d, h), nn.SiLU()]
+        d = h
+    layers.append(nn.Linear(d, out))
+    return nn.Sequential(*layers)
+
+
+class ActorCritic(nn.Module):
+    """Gaussian actor with fixed log-std and a value critic, sharing one observation normaliser."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: PPOConfig, critic_obs_dim: int | None = None):
+        super().__init__()
+        self.obs_norm = RunningNorm(obs_dim, cfg.obs_clip)
+        self.critic_obs_norm = RunningNorm(critic_obs_dim, cfg.obs_clip) if critic_obs_dim else None
+        self.value_norm = RunningNorm(1, clip=1e6)
+        self.actor = mlp(obs_dim, cfg.actor_hidden, act_dim)
+        self.critic = mlp(critic_obs_dim or obs_dim, cfg.critic_hidden, 1)
+        self.register_buffer("log_std", torch.full((act_dim,), float(cfg.log_std)))
+        with torch.no_grad():  # small initial actions: start near the residual base
+            self.actor[-1].weight.mul_(0.01)
+            self.actor[-1].bias.zero_()
+
+    def act_mean(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(self.obs_norm(obs))
+
+    def value_normalized(self, obs: torch.Tensor, critic_obs: torch.Tensor | None = None) -> torch.Tensor:
+        """Critic output in units of the running return statistics (rl_games' normalize_value)."""
+        if self.critic_obs_norm is not None:
+            return self.critic(self.critic_obs_norm(critic_obs)).squeeze(-1)
+        return self.critic(self.obs_norm(obs)).squeeze(-1)
+
+    def denorm_value(self, v: torch.Tensor) -> torch.Tensor:
+        return v * torch.sqrt(self.value_norm.var.float() + self.value_norm.eps) + self.value_norm.mean.float()
+
+    def norm_value(self, v: torch.Tensor) -> torch.Tensor:
+        return (v - self.value_norm.mean.float()) / torch.sqrt(self.value_norm.var.float() + self.value_norm.eps)
+
+    def value(self, obs: torch.Tensor, critic_obs: torch.Tensor | None = None) -> torch.Tensor:
+        return self.denorm_value(self.value_normalized(obs, critic_obs))
+
+    def forward(self, obs, actions, critic_obs=None):
+        """(log_prob, value, mean) for the update (one DDP forward)."""
+        mean = self.act_mean(obs)
+        std = torch.exp(self.log_std)
+        logp = torch.distributions.Normal(mean, std).log_prob(actions).sum(-1)
+        return logp, self.value_normalized(obs, critic_obs), mean
+
+
+@dataclass
+class Batch:
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logp: torch.Tensor
+    values: torch.Tensor
+    returns: torch.Tensor
+    advantages: torch.Tensor
+
+
+class RolloutStorage:
+    """Typed per-step transitions for T steps × N envs."""
+
+    def __init__(self, T: int, N: int, obs_dim: int, act_dim: int):
+        self.T, self.N = T, N
+        self.obs = torch.zeros(T, N, obs_dim)
+        self.actions = torch.zeros(T, N, act_dim)
+        self.logp = torch.zeros(T, N)
+        self.values = torch.zeros(T, N)
+        self.rewards = torch.zeros(T, N)
+        self.dones = torch.zeros(T, N)
+        self.returns = torch.zeros(T, N)
+        self.advantages = torch.zeros(T, N)
+        self.t = 0
+
+    def add(self, obs, actions, logp, values, rewards, dones) -> None:
+        if self.t >= self.T:
+            raise IndexError("RolloutStorage is full; call clear() after the update")
+        self.obs[self.t] = obs
+        self.actions[self.t] = actions
+        self.logp[self.t] = logp
+        self.values[self.t] = values
+        self.rewards[self.t] = rewards
+        self.dones[self.t] = dones
+        self.t += 1
+
+    def clear(self) -> None:
+        self.t = 0
+
+
+def compute_gae(rewards, values, dones, last_value, gamma: float, lam: float):
+    """GAE over (T, N). ``dones`` cut the trace (time-out rewards already include γ·V(s_T)).
+
+    Returns (returns, advantages).
+    """
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(last_value)
+    next_value = last_value
+    for t in reversed(range(T)):
+        nonterminal = 1.0 - dones[t]
+        delta = rewards[t] + gamma * next_value * nonterminal - values[t]
+        last = delta + gamma * lam * nonterminal * last
+        adv[t] = last
+        next_value = values[t]
+    return adv + values, adv
+
+
+class PPO:
+    def __init__(self, model: ActorCritic, cfg: PPOConfig, num_envs: int, obs_dim: int, act_dim: int,
+                 ddp_model: nn.Module | None = None):
+        self.model = model
+        self.train_model = ddp_model if ddp_model is not None else model
+        self.cfg = cfg
+        self.lr = cfg.lr
+        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.storage = RolloutStorage(cfg.horizon, num_envs, obs_dim, act_dim)
+
+    # -- rollout
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor):
+        mean = self.model.act_mean(obs)
+        std = torch.exp(self.model.log_std)
+        dist_ = torch.distributions.Normal(mean, std)
+        a = dist_.sample()
+        return a, dist_.log_prob(a).sum(-1), self.model.value(obs)
+
+    @torch.no_grad()
+    def process_env_step(self, obs, actions, logp, values, rewards, dones, time_outs, terminal_obs) -> None:
+        rewards = rewards.clone()
+        if time_outs.any():
+            v_T = self.model.value(terminal_obs[time_outs])
+            rewards[time_outs] += self.cfg.gamma * v_T
+        self.storage.add(obs, actions, logp, values, rewards, dones.float())
+
+    @torch.no_grad()
+    def compute_returns(self, last_obs: torch.Tensor) -> None:
+        s = self.storage
+        last_v = self.model.value(last_obs)
+        s.returns, s.advantages = compute_gae(s.rewards, s.values, s.dones, last_v, self.cfg.gamma, self.cfg.lam)
+
+    # -- learning
+    def update(self, generator: torch.Generator | None = None, policy_frozen: bool = False) -> dict[str, float]:
+        """PPO epochs over the stored rollout. ``policy_frozen``: critic-only (warm-up)."""
+        s, cfg = self.storage, self.cfg
+        self.model.value_norm.update(s.returns.reshape(-1, 1))
+        n = s.T * s.N
+        flat = Batch(s.obs.reshape(n, -1), s.actions.reshape(n, -1), s.logp.reshape(n), s.values.reshape(n),
+                     s.returns.reshape(n), s.advantages.reshape(n))
+        adv = flat.advantages
+        if _dist():
+            stats = torch.stack([adv.sum(), (adv * adv).sum(), torch.tensor(float(n))])
+            dist.all_reduce(stats)
+            mu = stats[0] / stats[2]
+            sd = torch.sqrt(torch.clamp(stats[1] / stats[2] - mu * mu, min=1e-12))
+        else:
+            mu, sd = adv.mean(), adv.std()
+        adv = (adv - mu) / (sd + 1e-8)
+        mb = n // cfg.minibatches
+        logs = {"loss/policy": 0.0, "loss/value": 0.0, "loss/bounds": 0.0, "ppo/clip_frac": 0.0, "ppo/kl": 0.0,
+                "ppo/grad_norm": 0.0}
+        k = 0
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(n, generator=generator)
+            for i in range(cfg.minibatches):
+                idx = perm[i * mb:(i + 1) * mb]
+                logp, v, mean = self.train_model(flat.obs[idx], flat.actions[idx])
+                log_ratio = logp - flat.logp[idx]
+                ratio = torch.exp(log_ratio)
+                with torch.no_grad():
+                    kl = float(((ratio - 1) - log_ratio).mean())
+                    if _dist():
+                        t_kl = torch.tensor([kl])
+                        dist.all_reduce(t_kl)
+                        kl = float(t_kl) / dist.get_world_size()
+                    if cfg.desired_kl > 0 and not policy_frozen:
+                        if kl > 2.0 * cfg.desired_kl:
+                            self.lr = max(cfg.lr_min, self.lr / 1.5)
+                        elif kl < 0.5 * cfg.desired_kl:
+                            self.lr = min(cfg.lr_max, self.lr * 1.5)
+                        for g in self.opt.param_groups:
+                            g["lr"] = self.lr
+                a = adv[idx]
+                surr = torch.min(ratio * a, torch.clamp(ratio, 1 - cfg.clip, 1 + cfg.clip) * a)
+                pl = -surr.mean()
+                v_old = self.model.norm_value(flat.values[idx])
+                v_clip = v_old + torch.clamp(v - v_old, -cfg.value_clip, cfg.value_clip)
+                ret = self.model.norm_value(flat.returns[idx])
+                vl = torch.max((v - ret) ** 2, (v_clip - ret) ** 2).mean()
+                bl = (torch.clamp(mean - 1.0, min=0) ** 2 + torch.clamp(-1.0 - mean, min=0) ** 2).sum(-1).mean()
+                if policy_frozen:
+                    loss = cfg.value_coef * vl
+                else:
+                    loss = pl + cfg.value_coef * vl + cfg.bounds_coef * bl
+                self.opt.zero_grad(set_to_none=True)
+                loss.backward()
+                gn = nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+                self.opt.step()
+                with torch.no_grad():
+                    logs["loss/policy"] += float(pl)
+                    logs["loss/value"] += float(vl)
+                    logs["loss/bounds"] += float(bl)
+                    logs["ppo/clip_frac"] += float(((ratio - 1).abs() > cfg.clip).float().mean())
+                    logs["ppo/kl"] += kl
+                    logs["ppo/grad_norm"] += float(gn)
+                k += 1
+        s.clear()
+        out = {key: val / k for key, val in logs.items()}
+        out["ppo/lr"] = self.lr
+        return out

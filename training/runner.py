@@ -1,0 +1,324 @@
+"""On-policy runner for the teacher: loop, logging, checkpoints, curriculum, DDP.
+
+    physhmr train teacher --config configs/teacher.toml [--resume]
+    torchrun --nproc_per_node 2 -m physhmr.training.runner --config ... (scale-out; gloo on CPU, nccl on GPU)
+
+Checkpoint (``<out_dir>/checkpoint.pt``, written atomically every ``checkpoint_minutes`` and at
+exit): model (incl. normaliser), optimiser, counters, curriculum stage, per-clip failure EMAs,
+and the numpy/torch/python RNG states, so ``--resume`` continues the run where it stopped.
+Log: ``<out_dir>/log.csv``, one row per iteration (reward terms, episode length, success,
+steps/s, timings, memory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import random
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from physhmr.sim import obs_spec, skeleton as sk
+
+from .config import TeacherConfig, load_config
+from .imitation_env import ImitationEnv
+from .ppo import PPO, ActorCritic
+from .reference import ReferenceBank
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def shared_dir() -> Path:
+    return Path(os.environ.get("PHYSHMR_SHARED", REPO_ROOT.parent / "shared"))
+
+
+def resolve(path: str) -> Path:
+    p = Path(path).expanduser()
+    if p.is_absolute() or p.exists():
+        return p
+    q = REPO_ROOT / p
+    return q
+
+
+def default_split_file() -> Path:
+    return shared_dir() / "mocap" / "bandai-namco" / "test_split.txt"
+
+
+def load_training_clips(cfg: TeacherConfig):
+    """Train-split clips from the library (test split removed), filtered as configured."""
+    from physhmr.sim.motion import MotionLibrary, read_split_file
+    lib_path = resolve(cfg.run.library)
+    if not lib_path.is_file():
+        raise FileNotFoundError(f"motion library not found: {lib_path} (build it with `physhmr motion import`)")
+    lib = MotionLibrary.load(lib_path)
+    split = Path(cfg.run.split_file) if cfg.run.split_file else default_split_file()
+    test = set()
+    if split.is_file():
+        test = {Path(n).stem for n in read_split_file(split)}
+    clips = [c for c in lib if c.name not in test and Path(c.name).stem not in test]
+    if cfg.run.clip_filter:
+        pre = tuple(cfg.run.clip_filter)
+        clips = [c for c in clips if str(c.meta.get("content", "")).startswith(pre)]
+    if cfg.run.max_clips > 0:
+        clips = clips[:cfg.run.max_clips]
+    if not clips:
+        raise ValueError(f"no training clips left in {lib_path} after removing the test split and filters")
+    return clips, sorted(test)
+
+
+class Curriculum:
+    def __init__(self, bank: ReferenceBank, stages: list[list[str]]):
+        self.bank = bank
+        self.stages = [s for s in stages]
+        self.stage = 0
+        self.iters_in_stage = 0
+
+    def clip_ids(self) -> np.ndarray:
+        prefixes = [p for st in self.stages[:self.stage + 1] for p in st]
+        ids = self.bank.clip_ids_with_prefixes(prefixes) if prefixes else np.arange(self.bank.num_clips)
+        if self.stage >= len(self.stages) - 1 or len(ids) == 0:
+            # last stage (or contents we don't know): everything
+            covered = self.bank.clip_ids_with_prefixes([p for st in self.stages for p in st])
+            rest = np.setdiff1d(np.arange(self.bank.num_clips), covered)
+            ids = np.union1d(ids, rest) if self.stage >= len(self.stages) - 1 else np.arange(self.bank.num_clips)
+        return ids
+
+    def maybe_advance(self, success: float, threshold: float, min_iters: int) -> bool:
+        self.iters_in_stage += 1
+        if self.stage < len(self.stages) - 1 and self.iters_in_stage >= min_iters and success >= threshold:
+            self.stage += 1
+            self.iters_in_stage = 0
+            return True
+        return False
+
+
+class TeacherRunner:
+    def __init__(self, cfg: TeacherConfig, resume: bool = False, bank: ReferenceBank | None = None,
+                 quiet: bool = False):
+        self.cfg = cfg
+        self.quiet = quiet
+        self.rank, self.world = 0, 1
+        if dist.is_available() and int(os.environ.get("WORLD_SIZE", "1")) > 1 and not dist.is_initialized():
+            backend = "nccl" if torch.cuda.is_available() else "gloo"
+            dist.init_process_group(backend)
+        if dist.is_available() and dist.is_initialized():
+            self.rank, self.world = dist.get_rank(), dist.get_world_size()
+        torch.set_num_threads(cfg.ppo.torch_threads)
+        self._seed(cfg.run.seed)
+        self.out = resolve(cfg.run.out_dir)
+        if self.rank == 0:
+            self.out.mkdir(parents=True, exist_ok=True)
+        self.test_names: list[str] = []
+        if bank is None:
+            clips, self.test_names = load_training_clips(cfg)
+            bank = ReferenceBank.from_clips(clips)
+        self.bank = bank
+        self.curriculum = Curriculum(bank, cfg.env.curriculum)
+        self.env = ImitationEnv(bank, cfg.env, cfg.reward, seed=cfg.run.seed + 1000 * self.rank,
+                                clip_ids=self.curriculum.clip_ids())
+        self.obs_dim = obs_spec.TEACHER.size
+        self.model = ActorCritic(self.obs_dim, sk.NUM_HINGES, cfg.ppo)
+        ddp = None
+        if self.world > 1:
+            ddp = torch.nn.parallel.DistributedDataParallel(self.model)
+        self.ppo = PPO(self.model, cfg.ppo, cfg.env.num_envs, self.obs_dim, sk.NUM_HINGES, ddp_model=ddp)
+        self.gen = torch.Generator().manual_seed(cfg.run.seed + 17)
+        self.iteration = 0
+        self.steps = 0
+        self.wall = 0.0
+        self.recent: list[tuple[int, bool]] = []
+        if resume and self.checkpoint_path.is_file():
+            self.load_checkpoint()
+        elif resume and self.rank == 0 and not quiet:
+            print(f"no checkpoint at {self.checkpoint_path}; starting fresh")
+        self.obs = torch.from_numpy(self.env.reset())
+        if self.iteration == 0:
+            self.model.obs_norm.update(self.obs)
+
+    @staticmethod
+    def _seed(seed: int) -> None:
+        random.seed(seed)
+        np.random.seed(seed)
+        torch.manual_seed(seed)
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    @property
+    def log_path(self) -> Path:
+        return self.out / "log.csv"
+
+    # --------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(), "optim": self.ppo.opt.state_dict(), "lr": self.ppo.lr,
+            "iteration": self.iteration, "steps": self.steps, "wall": self.wall,
+            "stage": self.curriculum.stage, "iters_in_stage": self.curriculum.iters_in_stage,
+            "fail_ema": self.env.fail_ema.copy(), "clip_names": list(self.bank.names),
+            "rng": {"numpy_env": self.env.rng.bit_generator.state, "torch": torch.get_rng_state(),
+                    "gen": self.gen.get_state(), "python": random.getstate(), "np_global": np.random.get_state()},
+            "config": self.cfg.to_dict(), "obs_spec_version": obs_spec.OBS_SPEC_VERSION,
+        }
+
+    def save_checkpoint(self) -> None:
+        if self.rank != 0:
+            return
+        tmp = self.checkpoint_path.with_suffix(".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, self.checkpoint_path)
+
+    def load_checkpoint(self) -> None:
+        ck = torch.load(self.checkpoint_path, map_location="cpu", weights_only=False)
+        if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
+            raise ValueError(f"{self.checkpoint_path}: obs spec v{ck.get('obs_spec_version')} != v{obs_spec.OBS_SPEC_VERSION}")
+        self.model.load_state_dict(ck["model"])
+        self.ppo.opt.load_state_dict(ck["optim"])
+        self.ppo.lr = ck.get("lr", self.ppo.lr)
+        self.iteration, self.steps, self.wall = ck["iteration"], ck["steps"], ck["wall"]
+        self.curriculum.stage, self.curriculum.iters_in_stage = ck["stage"], ck["iters_in_stage"]
+        names = ck.get("clip_names", [])
+        if names == list(self.bank.names):
+            self.env.fail_ema[:] = ck["fail_ema"]
+        else:  # library changed: carry failure rates over by name
+            old = dict(zip(names, ck["fail_ema"]))
+            self.env.fail_ema[:] = [old.get(n, 0.5) for n in self.bank.names]
+        self.env.set_active_clips(self.curriculum.clip_ids())
+        rng = ck["rng"]
+        if self.rank == 0:
+            self.env.rng.bit_generator.state = rng["numpy_env"]
+        torch.set_rng_state(rng["torch"])
+        self.gen.set_state(rng["gen"])
+        random.setstate(rng["python"])
+        np.random.set_state(rng["np_global"])
+        if not self.quiet and self.rank == 0:
+            print(f"resumed {self.checkpoint_path}: iteration {self.iteration}, {self.steps:,} steps, stage {self.curriculum.stage}")
+
+    # --------------------------------------------------------------- loop
+    def iterate(self) -> dict:
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        terms_sum: dict[str, float] = {}
+        eps = []
+        diverged = 0
+        for _ in range(cfg.ppo.horizon):
+            a, logp, v = self.ppo.act(self.obs)
+            obs, rew, done, info = self.env.step(a.numpy())
+            obs_t = torch.from_numpy(obs)
+            self.ppo.process_env_step(self.obs, a, logp, v, torch.from_numpy(rew), torch.from_numpy(done),
+                                      torch.from_numpy(info["time_outs"]), torch.from_numpy(info["terminal_obs"]))
+            self.obs = obs_t
+            for k, val in info["terms"].items():
+                terms_sum[k] = terms_sum.get(k, 0.0) + float(val.mean())
+            eps += info["episodes"]
+            diverged += info["diverged"]
+        self.ppo.compute_returns(self.obs)
+        t1 = time.perf_counter()
+        rollout_obs = self.ppo.storage.obs.reshape(-1, self.obs_dim).clone()
+        logs = self.ppo.update(self.gen, policy_frozen=self.iteration < cfg.ppo.critic_warmup_iters)
+        self.model.obs_norm.update(rollout_obs)
+        t2 = time.perf_counter()
+        n_steps = cfg.ppo.horizon * cfg.env.num_envs * self.world
+        self.iteration += 1
+        self.steps += n_steps
+        self.wall += t2 - t0
+        self.recent = (self.recent + [(e.clip, e.failed) for e in eps])[-400:]
+        success = 1.0 - float(np.mean([f for _, f in self.recent])) if self.recent else 0.0
+        if self.curriculum.maybe_advance(success, cfg.env.curriculum_success, cfg.env.curriculum_min_iters):
+            self.env.set_active_clips(self.curriculum.clip_ids())
+            self.recent = []
+        row = {"iteration": self.iteration, "steps": self.steps, "wall_s": round(self.wall, 2),
+               "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
+               "update_s": round(t2 - t1, 3), "stage": self.curriculum.stage, "active_clips": len(self.env.active)}
+        H = cfg.ppo.horizon
+        total = 0.0
+        for k, val in terms_sum.items():
+            row[f"reward/{k}"] = round(val / H, 5)
+            total += val / H
+        row["reward/total"] = round(total, 5)
+        row["episode/length"] = round(float(np.mean([e.length for e in eps])), 2) if eps else float("nan")
+        row["episode/success"] = round(success, 4)
+        row["episode/count"] = len(eps)
+        row["sim/diverged"] = diverged
+        row.update({k: round(v, 6) for k, v in logs.items()})
+        row["mem/max_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        return row
+
+    def write_log(self, row: dict) -> None:
+        if self.rank != 0:
+            return
+        new = not self.log_path.is_file()
+        with open(self.log_path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row.keys()), extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+    def train(self) -> dict:
+        from tqdm import tqdm
+        cfg = self.cfg
+        start = time.monotonic()
+        last_ck = time.monotonic()
+        bar = None
+        if self.rank == 0 and not self.quiet:
+            bar = tqdm(total=cfg.run.total_steps, initial=self.steps, unit="step", unit_scale=True, dynamic_ncols=True)
+        row: dict = {}
+        done_iters = 0
+        try:
+            while self.steps < cfg.run.total_steps:
+                row = self.iterate()
+                done_iters += 1
+                self.write_log(row)
+                if bar is not None:
+                    bar.update(row["steps"] - bar.n)
+                    bar.set_postfix(R=row["reward/total"], len=row["episode/length"], succ=row["episode/success"],
+                                    stage=row["stage"], sps=row["steps_per_s"])
+                if time.monotonic() - last_ck > 60 * cfg.run.checkpoint_minutes:
+                    self.save_checkpoint()
+                    last_ck = time.monotonic()
+                if cfg.run.max_iters and done_iters >= cfg.run.max_iters:
+                    break
+                if cfg.run.max_minutes and time.monotonic() - start > 60 * cfg.run.max_minutes:
+                    break
+        finally:
+            self.save_checkpoint()
+            if bar is not None:
+                bar.close()
+        return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Train the imitation teacher (PPO)")
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON",
+                    help="override a config field, e.g. --set run.max_iters=10")
+    args = ap.parse_args(argv)
+    overrides: dict = {}
+    for item in args.set:
+        key, _, val = item.partition("=")
+        sec, _, fld = key.partition(".")
+        if not fld:
+            raise SystemExit(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            v = json.loads(val)
+        except json.JSONDecodeError:
+            v = val
+        overrides.setdefault(sec, {})[fld] = v
+    cfg = load_config(args.config, overrides)
+    runner = TeacherRunner(cfg, resume=args.resume)
+    runner.train()
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
