@@ -127,7 +127,7 @@ class TeacherRunner:
         self.model = ActorCritic(self.obs_dim, sk.NUM_HINGES, cfg.ppo)
         ddp = None
         if self.world > 1:
-            ddp = torch.nn.parallel.DistributedDataParallel(self.model)
+            ddp = torch.nn.parallel.DistributedDataParallel(self.model, find_unused_parameters=True)
         self.ppo = PPO(self.model, cfg.ppo, cfg.env.num_envs, self.obs_dim, sk.NUM_HINGES, ddp_model=ddp)
         self.gen = torch.Generator().manual_seed(cfg.run.seed + 17)
         self.iteration = 0

@@ -1,0 +1,123 @@
+"""Teacher env, runner (checkpoint/resume), export parity, DDP, split hygiene."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from _clips import standing_wave_clip  # noqa: E402
+from physhmr.sim import obs_spec  # noqa: E402
+from physhmr.training.config import load_config  # noqa: E402
+from physhmr.training.imitation_env import ImitationEnv  # noqa: E402
+from physhmr.training.reference import ReferenceBank  # noqa: E402
+from physhmr.training.runner import TeacherRunner  # noqa: E402
+
+HERE = Path(__file__).parent
+
+
+@pytest.fixture(scope="module")
+def bank():
+    return ReferenceBank.from_clips([standing_wave_clip(T=60), standing_wave_clip(T=45, name="w2", amp=0.3)])
+
+
+def _cfg(tmp, **run):
+    return load_config(overrides={"env": {"num_envs": 8}, "ppo": {"horizon": 8, "critic_warmup_iters": 1,
+                                  "actor_hidden": [64, 32], "critic_hidden": [64, 32]},
+                                  "run": {"out_dir": str(tmp), "total_steps": 10 ** 9, **run}})
+
+
+def test_env_shapes_rsi_and_zero_residual_tracks(bank):
+    cfg = _cfg("/tmp/unused")
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    obs = env.reset()
+    assert obs.shape == (8, obs_spec.TEACHER.size) and obs.dtype == np.float32
+    assert np.all(env.frame <= bank.lengths[env.clip] - 2)
+    fails = 0
+    for _ in range(30):
+        obs, rew, done, info = env.step(np.zeros((8, 69)))
+        assert np.all(np.isfinite(obs)) and rew.shape == (8,)
+        assert set(info["terms"]) == {"pos", "rot", "vel", "angvel", "power"}
+        fails += sum(e.failed for e in info["episodes"])
+        assert np.all(info["time_outs"] <= done)
+    assert fails == 0  # the PD feed-forward base alone tracks a standing wave
+
+
+def test_early_termination_when_far_from_reference(bank):
+    cfg = _cfg("/tmp/unused")
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    env.sim.reset(None, [3.0, 0, 1.0], [1, 0, 0, 0], np.zeros(69))  # teleport 3 m away
+    _, _, done, info = env.step(np.zeros((8, 69)))
+    assert done.all() and not info["time_outs"].any()
+    assert all(e.failed for e in info["episodes"])
+    assert np.all(env.fail_ema > 0.5)  # hard-negative weights went up
+
+
+def test_runner_checkpoint_resume_and_export(bank, tmp_path):
+    r = TeacherRunner(_cfg(tmp_path, max_iters=3), bank=bank, quiet=True)
+    r.train()
+    assert r.checkpoint_path.is_file() and r.log_path.is_file()
+    lines = r.log_path.read_text().splitlines()
+    assert len(lines) == 4 and "reward/pos" in lines[0] and "episode/success" in lines[0]
+    w = [p.detach().clone() for p in r.model.parameters()]
+    r2 = TeacherRunner(_cfg(tmp_path, max_iters=2), bank=bank, resume=True, quiet=True)
+    assert r2.iteration == 3 and r2.steps == r.steps
+    for a, b in zip(w, r2.model.parameters()):
+        torch.testing.assert_close(a, b.detach())
+    torch.testing.assert_close(r.model.obs_norm.mean, r2.model.obs_norm.mean)
+    r2.train()
+    assert r2.iteration == 5
+    assert len(r2.log_path.read_text().splitlines()) == 6
+
+    from physhmr.policies.bundle import load_bundle
+    from physhmr.training.export import export_teacher_bundle, onnx_parity
+    folder = export_teacher_bundle(r2.model, tmp_path / "bundle", r2.cfg, r2.steps)
+    assert onnx_parity(r2.model, folder / "policy.onnx", obs_spec.TEACHER.size) < 1e-4
+    b = load_bundle(folder, kind="teacher")
+    assert b.manifest["data"]["licence"] == "CC BY-NC 4.0"
+    import onnx
+    meta = {p.key: p.value for p in onnx.load(str(folder / "policy.onnx")).metadata_props}
+    assert meta["physhmr/obs_spec_version"] == str(obs_spec.OBS_SPEC_VERSION)
+    assert "L_Hip_x" in meta["physhmr/joint_names"]
+
+    from physhmr.training.plots import plot_training_log
+    png = plot_training_log(r2.log_path)
+    assert png.stat().st_size > 10_000
+
+
+def test_ddp_two_cpu_ranks_keep_identical_weights(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(HERE))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           str(HERE / "ddp_worker.py"), str(tmp_path)]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stderr[-3000:]
+    a, b = (tmp_path / "rank0.sha").read_text(), (tmp_path / "rank1.sha").read_text()
+    assert a == b
+
+
+def test_training_clips_exclude_test_split(tmp_path):
+    """The training manifest never contains a test-split clip (on a library the test makes)."""
+    from physhmr.training.runner import load_training_clips
+    motion = pytest.importorskip("physhmr.sim.motion")
+    clips = []
+    for name, content in [("dataset-1_walk_active_001", "walk"), ("dataset-1_walk_giant_001", "walk"),
+                          ("dataset-2_wave-left-hand_elderly_006", "wave-left-hand")]:
+        c = standing_wave_clip(T=10, name=name)
+        clips.append(motion.MotionClip.from_hinges(name, 30.0, c.root_pos, c.root_quat, c.hinges,
+                                                   meta={"content": content}))
+    lib = motion.MotionLibrary(clips)
+    lib.save(tmp_path / "lib.npz")
+    split = tmp_path / "split.txt"
+    split.write_text("dataset-1/dataset-1_walk_giant_001.bvh\ndataset-2/dataset-2_wave-left-hand_elderly_006.bvh\n")
+    cfg = load_config(overrides={"run": {"library": str(tmp_path / "lib.npz"), "split_file": str(split)}})
+    train, test = load_training_clips(cfg)
+    names = {c.name for c in train}
+    assert names == {"dataset-1_walk_active_001"}
+    assert not names & set(test)
