@@ -1,0 +1,415 @@
+"""Motion clips of the humanoid: hinge trajectories + everything FK gives, and a library of them.
+
+A :class:`MotionClip` is built from a root trajectory and 69 hinge angles; body positions,
+rotations, velocities and keypoint sites come from forward kinematics through the MuJoCo model
+(``mujoco.mj_kinematics``), so what a clip says about bodies is exactly what the simulator would
+show for the same qpos.  Velocities are finite differences at the clip's fps (central inside,
+one-sided at the ends), so ``body_vel`` is consistent with ``body_pos`` and ``fps``.
+
+Files are ``.npz`` without pickle: arrays, plus the name / fps / meta as JSON strings.
+A :class:`MotionLibrary` concatenates many clips in one file (``offsets`` delimit them).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import mujoco
+import numpy as np
+
+from . import rotations as rot
+from . import skeleton as sk
+from .humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT, body_ids, build_model, site_ids
+
+MOTION_FORMAT_VERSION = 1
+# arrays a clip stores, with their per-frame shapes
+_PRIMARY = {"root_pos": (3,), "root_quat": (4,), "hinges": (sk.NUM_HINGES,)}
+_DERIVED = {
+    "local_quat": (sk.NUM_JOINTS, 4), "body_pos": (sk.NUM_BODIES, 3), "body_quat": (sk.NUM_BODIES, 4),
+    "body_vel": (sk.NUM_BODIES, 3), "body_angvel": (sk.NUM_BODIES, 3), "dof_vel": (sk.NUM_HINGES,),
+    "site_pos": (len(sk.SITE_NAMES), 3),
+}
+_ARRAYS = {**_PRIMARY, **_DERIVED}
+
+
+class MotionError(ValueError):
+    """Bad motion data (wrong shapes, non-finite values, malformed files)."""
+
+
+class Kinematics:
+    """Forward kinematics of the humanoid through its MuJoCo model (free root, no physics)."""
+
+    def __init__(self, model: mujoco.MjModel | None = None):
+        self.model = model if model is not None else build_model()
+        self.data = mujoco.MjData(self.model)
+        self.bid = body_ids(self.model)
+        self.sid = site_ids(self.model)
+
+    def __call__(self, root_pos: np.ndarray, root_quat: np.ndarray, hinges: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(T,3), (T,4), (T,69) -> body_pos (T,24,3), body_quat (T,24,4), site_pos (T,19,3)."""
+        T = root_pos.shape[0]
+        qpos = np.empty((T, self.model.nq))
+        qpos[:, ROOT_POS] = root_pos
+        qpos[:, ROOT_QUAT] = rot.normalize(root_quat)
+        qpos[:, HINGE_QPOS] = hinges
+        bpos = np.empty((T, sk.NUM_BODIES, 3))
+        bquat = np.empty((T, sk.NUM_BODIES, 4))
+        spos = np.empty((T, len(sk.SITE_NAMES), 3))
+        m, d = self.model, self.data
+        for t in range(T):
+            d.qpos[:] = qpos[t]
+            mujoco.mj_kinematics(m, d)
+            bpos[t] = d.xpos[self.bid]
+            bquat[t] = d.xquat[self.bid]
+            spos[t] = d.site_xpos[self.sid]
+        return bpos, bquat, spos
+
+
+_KIN: Kinematics | None = None
+
+
+def kinematics() -> Kinematics:
+    """A shared :class:`Kinematics` (built on first use)."""
+    global _KIN
+    if _KIN is None:
+        _KIN = Kinematics()
+    return _KIN
+
+
+def finite_difference(x: np.ndarray, fps: float) -> np.ndarray:
+    """d/dt along axis 0: central differences inside, one-sided at the ends; zeros for T = 1."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.shape[0] < 2:
+        return np.zeros_like(x)
+    return np.gradient(x, 1.0 / fps, axis=0)
+
+
+def hinges_to_local_quat(hinges: np.ndarray) -> np.ndarray:
+    h = np.asarray(hinges, dtype=np.float64)
+    return rot.quat_from_xyz(h.reshape(h.shape[:-1] + (sk.NUM_JOINTS, 3)))
+
+
+def local_quat_to_hinges(local_quat: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+    """(T, 23, 4) local rotations -> (T, 69) hinge angles on one continuous branch.
+
+    Without ``reference`` the first frame takes, per joint, the branch with the smaller angles
+    (|a| + |b| + |c| after wrapping to [-pi, pi]); later frames follow the nearest branch
+    (``rotations.unwrap_xyz``).  With ``reference`` (T, 69), every frame takes the branch nearest
+    the reference frame (used when resampling or refining an existing hinge trajectory).
+    """
+    q = np.asarray(local_quat, dtype=np.float64)
+    T = q.shape[0]
+    xyz = rot.quat_to_xyz(q)  # (T, 23, 3), b in [-pi/2, pi/2]
+    if reference is not None:
+        ref = np.asarray(reference, dtype=np.float64).reshape(T, sk.NUM_JOINTS, 3)
+        return nearest_branch(xyz, ref).reshape(T, sk.NUM_HINGES)
+    alt = np.stack([xyz[0, :, 0] + np.pi, np.pi - xyz[0, :, 1], xyz[0, :, 2] + np.pi], axis=-1)
+    alt = (alt + np.pi) % (2 * np.pi) - np.pi
+    take = np.abs(alt).sum(-1) < np.abs(xyz[0]).sum(-1)
+    xyz[0] = np.where(take[:, None], alt, xyz[0])
+    return rot.unwrap_xyz(xyz).reshape(T, sk.NUM_HINGES)
+
+
+def nearest_branch(xyz: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Of the equivalent intrinsic x-y-z solutions of each rotation (mod 2 pi), the one nearest ref."""
+    two_pi = 2 * np.pi
+    alt = np.stack([xyz[..., 0] + np.pi, np.pi - xyz[..., 1], xyz[..., 2] + np.pi], axis=-1)
+    best, best_d = None, None
+    for cand in (xyz, alt):
+        cand = cand - two_pi * np.round((cand - ref) / two_pi)
+        d = np.abs(cand - ref).sum(-1)
+        if best is None:
+            best, best_d = cand, d
+        else:
+            take = d < best_d
+            best = np.where(take[..., None], cand, best)
+            best_d = np.where(take, d, best_d)
+    return best
+
+
+@dataclass
+class MotionClip:
+    """One motion of the humanoid at a fixed frame rate (world frame: Z-up, metres, radians).
+
+    root_pos (T,3), root_quat (T,4) wxyz, hinges (T,69) continuous branch, local_quat (T,23,4),
+    body_pos/body_vel/body_angvel (T,24,3), body_quat (T,24,4), dof_vel (T,69), site_pos (T,19,3).
+    meta: free-form strings (source path, content, style, take, licence, ...).
+    """
+
+    name: str
+    fps: float
+    root_pos: np.ndarray
+    root_quat: np.ndarray
+    hinges: np.ndarray
+    local_quat: np.ndarray
+    body_pos: np.ndarray
+    body_quat: np.ndarray
+    body_vel: np.ndarray
+    body_angvel: np.ndarray
+    dof_vel: np.ndarray
+    site_pos: np.ndarray
+    meta: dict[str, str] = field(default_factory=dict)
+
+    # --- construction ---------------------------------------------------------------------
+
+    @classmethod
+    def from_hinges(cls, name: str, fps: float, root_pos: np.ndarray, root_quat: np.ndarray,
+                    hinges: np.ndarray, meta: dict[str, str] | None = None,
+                    kin: Kinematics | None = None) -> "MotionClip":
+        """Build a clip from its primary arrays; FK through the MuJoCo model fills the rest."""
+        root_pos = np.array(root_pos, dtype=np.float64)
+        root_quat = np.array(root_quat, dtype=np.float64)
+        hinges = np.array(hinges, dtype=np.float64)
+        if not (isinstance(fps, (int, float)) and np.isfinite(fps) and fps > 0):
+            raise MotionError(f"clip {name!r}: fps must be a positive number, got {fps!r}")
+        _check_primary(name, root_pos, root_quat, hinges)
+        root_quat = rot.normalize(root_quat)
+        root_quat = _continuous_quat(root_quat)
+        kin = kin or kinematics()
+        bpos, bquat, spos = kin(root_pos, root_quat, hinges)
+        bquat = _continuous_quat(bquat)
+        return cls(
+            name=name, fps=float(fps), root_pos=root_pos, root_quat=root_quat, hinges=hinges,
+            local_quat=hinges_to_local_quat(hinges), body_pos=bpos, body_quat=bquat,
+            body_vel=finite_difference(bpos, fps), body_angvel=rot.angular_velocity(bquat, 1.0 / fps),
+            dof_vel=finite_difference(hinges, fps), site_pos=spos,
+            meta={str(k): str(v) for k, v in (meta or {}).items()},
+        )
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.hinges.shape[0])
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last frame."""
+        return (self.num_frames - 1) / self.fps
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def with_root_offset(self, offset: Sequence[float]) -> "MotionClip":
+        """The same clip with the root (and so every body) moved by a constant offset."""
+        return MotionClip.from_hinges(self.name, self.fps, self.root_pos + np.asarray(offset, float),
+                                      self.root_quat, self.hinges, self.meta)
+
+    def slice(self, start: int, stop: int) -> "MotionClip":
+        return MotionClip.from_hinges(self.name, self.fps, self.root_pos[start:stop], self.root_quat[start:stop],
+                                      self.hinges[start:stop], self.meta)
+
+    def resample(self, fps: float = 30.0) -> "MotionClip":
+        """The clip at another frame rate: roots lerped/slerped, joints slerped by timestamp, then FK.
+
+        New frames sit at 0, 1/fps, ... up to the clip's duration.  Hinges follow the branch
+        nearest the linear interpolation of the original hinges, so they stay continuous.
+        """
+        if not (np.isfinite(fps) and fps > 0):
+            raise MotionError(f"clip {self.name!r}: resample fps must be positive, got {fps!r}")
+        if abs(fps - self.fps) < 1e-9 or self.num_frames < 2:
+            return MotionClip.from_hinges(self.name, fps, self.root_pos, self.root_quat, self.hinges, self.meta)
+        n_new = int(np.floor(self.duration * fps + 1e-6)) + 1
+        t_new = np.arange(n_new) / fps
+        u = t_new * self.fps
+        i0 = np.clip(np.floor(u).astype(np.int64), 0, self.num_frames - 2)
+        w = np.clip(u - i0, 0.0, 1.0)
+        i1 = i0 + 1
+        root_pos = self.root_pos[i0] * (1 - w)[:, None] + self.root_pos[i1] * w[:, None]
+        root_quat = rot.slerp(self.root_quat[i0], self.root_quat[i1], w)
+        lq = rot.slerp(self.local_quat[i0], self.local_quat[i1], w[:, None])
+        h_lin = self.hinges[i0] * (1 - w)[:, None] + self.hinges[i1] * w[:, None]
+        hinges = local_quat_to_hinges(lq, reference=h_lin)
+        return MotionClip.from_hinges(self.name, fps, root_pos, root_quat, hinges, self.meta)
+
+    # --- files ----------------------------------------------------------------------------
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: getattr(self, k) for k in _ARRAYS}
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        header = {"format": "physhmr.motion_clip", "version": MOTION_FORMAT_VERSION, "name": self.name,
+                  "fps": self.fps, "meta": self.meta, "hinge_names": list(sk.HINGE_NAMES),
+                  "skeleton_version": sk.SKELETON_VERSION}
+        with open(path, "wb") as f:
+            np.savez(f, header=np.array(json.dumps(header)), **self.arrays())
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "MotionClip":
+        path = Path(path)
+        z = _open_npz(path)
+        header = _header(path, z, "physhmr.motion_clip")
+        arrays = {}
+        for k in _ARRAYS:
+            if k not in z:
+                raise MotionError(f"{path}: missing array {k!r}")
+            arrays[k] = np.asarray(z[k], dtype=np.float64)
+        T = arrays["hinges"].shape[0]
+        for k, shp in _ARRAYS.items():
+            if arrays[k].shape != (T,) + shp:
+                raise MotionError(f"{path}: array {k} has shape {arrays[k].shape}, expected {(T,) + shp}")
+        return cls(name=str(header["name"]), fps=float(header["fps"]), meta=dict(header.get("meta", {})), **arrays)
+
+
+def _continuous_quat(q: np.ndarray) -> np.ndarray:
+    """Flip quaternion signs along time so consecutive frames have a non-negative dot product."""
+    q = np.array(q, dtype=np.float64, copy=True)
+    if q.shape[0] < 2:
+        return q
+    d = np.sum(q[1:] * q[:-1], axis=-1)
+    flips = np.cumprod(np.where(d < 0, -1.0, 1.0), axis=0)
+    q[1:] *= flips[..., None]
+    return q
+
+
+def _check_primary(name: str, root_pos: np.ndarray, root_quat: np.ndarray, hinges: np.ndarray) -> None:
+    T = hinges.shape[0] if hinges.ndim == 2 else -1
+    for key, arr in (("root_pos", root_pos), ("root_quat", root_quat), ("hinges", hinges)):
+        shp = (T,) + _PRIMARY[key]
+        if arr.shape != shp or T < 1:
+            raise MotionError(f"clip {name!r}: {key} has shape {arr.shape}, expected {shp} with T >= 1")
+        bad = ~np.isfinite(arr)
+        if np.any(bad):
+            t, c = np.argwhere(bad)[0]
+            what = sk.HINGE_NAMES[c] if key == "hinges" else f"component {c}"
+            raise MotionError(f"clip {name!r}: {key} frame {t} {what} = {arr[t, c]!r} (non-finite)")
+    n = np.linalg.norm(root_quat, axis=-1)
+    if np.any(n < 1e-6):
+        t = int(np.argmax(n < 1e-6))
+        raise MotionError(f"clip {name!r}: root_quat frame {t} has zero norm")
+
+
+def _open_npz(path: Path):
+    try:
+        return np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise MotionError(f"{path}: cannot read as npz: {exc}") from None
+
+
+def _header(path: Path, z, fmt: str) -> dict:
+    if "header" not in z:
+        raise MotionError(f"{path}: no 'header' entry (not a physhmr motion file)")
+    header = json.loads(str(z["header"]))
+    if header.get("format") != fmt:
+        raise MotionError(f"{path}: format {header.get('format')!r}, expected {fmt!r}")
+    if header.get("version") != MOTION_FORMAT_VERSION:
+        raise MotionError(f"{path}: format version {header.get('version')!r}, this code reads {MOTION_FORMAT_VERSION}")
+    if header.get("hinge_names") != list(sk.HINGE_NAMES):
+        raise MotionError(f"{path}: hinge order differs from this skeleton's HINGE_NAMES")
+    return header
+
+
+class MotionLibrary:
+    """Many clips; one ``.npz`` holds them all (arrays concatenated along time + ``offsets``)."""
+
+    def __init__(self, clips: Iterable[MotionClip] = ()):
+        self.clips: list[MotionClip] = list(clips)
+        self._index = {}
+        for i, c in enumerate(self.clips):
+            if c.name in self._index:
+                raise MotionError(f"duplicate clip name {c.name!r} in library")
+            self._index[c.name] = i
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def __iter__(self):
+        return iter(self.clips)
+
+    def __getitem__(self, key: int | str) -> MotionClip:
+        if isinstance(key, str):
+            if key not in self._index:
+                raise KeyError(f"no clip named {key!r} in the library ({len(self)} clips)")
+            return self.clips[self._index[key]]
+        return self.clips[key]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._index
+
+    @property
+    def names(self) -> list[str]:
+        return [c.name for c in self.clips]
+
+    @property
+    def total_frames(self) -> int:
+        return int(sum(c.num_frames for c in self.clips))
+
+    @property
+    def total_seconds(self) -> float:
+        return float(sum(c.num_frames / c.fps for c in self.clips))
+
+    def subset(self, names: Iterable[str]) -> "MotionLibrary":
+        return MotionLibrary(self[n] for n in names)
+
+    def split_names(self, test_split_file: str | Path) -> tuple[list[str], list[str]]:
+        """(train names, test names): a clip is in the test split when its name (the file stem)
+        or its ``meta['source']`` path ends with an entry of ``test_split_file`` (one per line)."""
+        test = read_split_file(test_split_file)
+        tr, te = [], []
+        for c in self.clips:
+            (te if in_split(c.name, c.meta.get("source", ""), test) else tr).append(c.name)
+        return tr, te
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not self.clips:
+            raise MotionError(f"{path}: refusing to save an empty motion library")
+        lengths = np.array([c.num_frames for c in self.clips], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        header = {"format": "physhmr.motion_library", "version": MOTION_FORMAT_VERSION,
+                  "names": self.names, "fps": [c.fps for c in self.clips], "meta": [c.meta for c in self.clips],
+                  "hinge_names": list(sk.HINGE_NAMES), "skeleton_version": sk.SKELETON_VERSION}
+        arrays = {k: np.concatenate([getattr(c, k) for c in self.clips]) for k in _ARRAYS}
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, header=np.array(json.dumps(header)), offsets=offsets, **arrays)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "MotionLibrary":
+        path = Path(path)
+        z = _open_npz(path)
+        header = _header(path, z, "physhmr.motion_library")
+        offsets = np.asarray(z["offsets"], dtype=np.int64)
+        names, fpss, metas = header["names"], header["fps"], header["meta"]
+        if not (len(names) == len(fpss) == len(metas) == len(offsets) - 1):
+            raise MotionError(f"{path}: {len(names)} names, {len(fpss)} fps, {len(metas)} meta, {len(offsets)} offsets disagree")
+        data = {}
+        for k, shp in _ARRAYS.items():
+            if k not in z:
+                raise MotionError(f"{path}: missing array {k!r}")
+            a = np.asarray(z[k], dtype=np.float64)
+            if a.shape != (offsets[-1],) + shp:
+                raise MotionError(f"{path}: array {k} has shape {a.shape}, expected {(int(offsets[-1]),) + shp}")
+            data[k] = a
+        clips = []
+        for i, n in enumerate(names):
+            s, e = offsets[i], offsets[i + 1]
+            clips.append(MotionClip(name=n, fps=float(fpss[i]), meta=dict(metas[i]),
+                                    **{k: data[k][s:e] for k in _ARRAYS}))
+        return cls(clips)
+
+
+def read_split_file(path: str | Path) -> list[str]:
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise MotionError(f"{path}: cannot read split file: {exc}") from None
+    return [ln.strip() for ln in lines if ln.strip() and not ln.strip().startswith("#")]
+
+
+def in_split(name: str, source: str, entries: Sequence[str]) -> bool:
+    src = source.replace("\\", "/")
+    for e in entries:
+        stem = Path(e).stem
+        if name == stem or (src and src.endswith(e)):
+            return True
+    return False
