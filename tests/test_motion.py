@@ -1,0 +1,158 @@
+"""MotionClip / MotionLibrary: FK through MuJoCo, velocities, resampling, npz files."""
+
+from __future__ import annotations
+
+import json
+
+import mujoco
+import numpy as np
+import pytest
+
+from physhmr.sim import rotations as rot
+from physhmr.sim import skeleton as sk
+from physhmr.sim.humanoid import HINGE_QPOS, build_model
+from physhmr.sim.motion import (MotionClip, MotionError, MotionLibrary, kinematics, local_quat_to_hinges)
+from physhmr.sim.procedural import random_motion
+from physhmr.sim.retarget import fk_numpy
+
+
+@pytest.fixture(scope="module")
+def clip() -> MotionClip:
+    return random_motion(seed=3, duration=1.5, fps=30.0)
+
+
+def test_mujoco_hinge_composition_is_intrinsic_xyz():
+    """Each body's three hinges compose as R = Rx(a) Ry(b) Rz(c) (quat_from_xyz)."""
+    model = build_model(fixed_root=True)
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    h = rng.uniform(-1.2, 1.2, size=sk.NUM_HINGES)
+    data.qpos[:] = h  # fixed root: qpos is the 69 hinges
+    mujoco.mj_kinematics(model, data)
+    ids = np.array([model.body(n).id for n in sk.BODY_NAMES])
+    q_world = data.xquat[ids]
+    for j, b in enumerate(sk.JOINT_BODIES, start=1):
+        parent = sk.PARENT_INDEX[j]
+        local = rot.quat_mul(rot.quat_conj(q_world[parent]), q_world[j])
+        expect = rot.quat_from_xyz(h[3 * (j - 1):3 * j])
+        assert abs(abs(np.dot(local, expect)) - 1.0) < 1e-10, b
+
+
+def test_numpy_fk_matches_mujoco(clip):
+    pos, R, _ = fk_numpy(clip.root_pos, rot.quat_to_mat(clip.root_quat), clip.hinges)
+    assert np.abs(pos - clip.body_pos).max() < 1e-9
+    assert np.abs(rot.mat_to_quat(R) - rot.mat_to_quat(rot.quat_to_mat(clip.body_quat))).max() < 1e-9
+
+
+def test_clip_shapes_and_fk_consistency(clip):
+    T = clip.num_frames
+    assert clip.root_pos.shape == (T, 3) and clip.root_quat.shape == (T, 4)
+    assert clip.hinges.shape == (T, 69) and clip.local_quat.shape == (T, 23, 4)
+    assert clip.body_pos.shape == (T, 24, 3) and clip.body_quat.shape == (T, 24, 4)
+    assert clip.body_vel.shape == (T, 24, 3) and clip.body_angvel.shape == (T, 24, 3)
+    assert clip.dof_vel.shape == (T, 69) and clip.site_pos.shape == (T, 19, 3)
+    # body 0 is the pelvis = the root
+    assert np.allclose(clip.body_pos[:, 0], clip.root_pos)
+    # one frame by hand through MuJoCo
+    kin = kinematics()
+    d = mujoco.MjData(kin.model)
+    t = 17
+    d.qpos[:3] = clip.root_pos[t]
+    d.qpos[3:7] = clip.root_quat[t]
+    d.qpos[HINGE_QPOS] = clip.hinges[t]
+    mujoco.mj_kinematics(kin.model, d)
+    assert np.allclose(d.site_xpos[kin.sid], clip.site_pos[t])
+    assert np.allclose(np.abs(np.sum(d.xquat[kin.bid] * clip.body_quat[t], -1)), 1.0)
+    assert np.allclose(clip.local_quat, rot.quat_from_xyz(clip.hinges.reshape(T, 23, 3)))
+
+
+def test_velocities_are_finite_differences_at_fps(clip):
+    dt = 1.0 / clip.fps
+    t = 10
+    v = (clip.body_pos[t + 1] - clip.body_pos[t - 1]) / (2 * dt)
+    assert np.allclose(clip.body_vel[t], v)
+    assert np.allclose(clip.dof_vel[t], (clip.hinges[t + 1] - clip.hinges[t - 1]) / (2 * dt))
+    # angular velocity: rotating the body by w*dt reproduces the next frame to first order
+    b = sk.BODY_INDEX["L_Elbow"]
+    dq = rot.axis_angle_to_quat(clip.body_angvel[t, b] * dt)
+    pred = rot.quat_mul(dq, clip.body_quat[t, b])
+    assert rot.quat_angle(rot.quat_mul(pred, rot.quat_conj(clip.body_quat[t + 1, b]))) < 0.02
+
+
+def test_bad_primary_arrays_are_named():
+    T = 5
+    h = np.zeros((T, 69))
+    h[3, sk.HINGE_NAMES.index("L_Knee_y")] = np.nan
+    q = np.tile([1.0, 0, 0, 0], (T, 1))
+    with pytest.raises(MotionError, match=r"hinges frame 3 L_Knee_y"):
+        MotionClip.from_hinges("bad", 30.0, np.zeros((T, 3)), q, h)
+    with pytest.raises(MotionError, match=r"root_pos has shape \(4, 3\)"):
+        MotionClip.from_hinges("bad", 30.0, np.zeros((4, 3)), q, np.zeros((T, 69)))
+    with pytest.raises(MotionError, match="fps"):
+        MotionClip.from_hinges("bad", 0.0, np.zeros((T, 3)), q, np.zeros((T, 69)))
+
+
+def test_npz_round_trip(clip, tmp_path):
+    clip.meta["content"] = "test"
+    path = clip.save(tmp_path / "c.npz")
+    back = MotionClip.load(path)
+    assert back.name == clip.name and back.fps == clip.fps and back.meta == clip.meta
+    for k, v in clip.arrays().items():
+        assert np.array_equal(getattr(back, k), v), k
+    # no pickle inside
+    z = np.load(path, allow_pickle=False)
+    assert json.loads(str(z["header"]))["format"] == "physhmr.motion_clip"
+
+
+def test_load_rejects_foreign_npz(tmp_path):
+    p = tmp_path / "x.npz"
+    np.savez(p, a=np.zeros(3))
+    with pytest.raises(MotionError, match="no 'header'"):
+        MotionClip.load(p)
+    with pytest.raises(MotionError, match="cannot read"):
+        MotionClip.load(tmp_path / "missing.npz")
+
+
+def test_library_round_trip_and_split(tmp_path):
+    clips = [random_motion(seed=s, duration=0.5 + 0.1 * s, name=f"dataset-2_walk_normal_00{s}") for s in range(3)]
+    lib = MotionLibrary(clips)
+    assert len(lib) == 3 and lib.total_frames == sum(c.num_frames for c in clips)
+    p = lib.save(tmp_path / "lib.npz")
+    back = MotionLibrary.load(p)
+    assert back.names == lib.names
+    for a, b in zip(lib, back):
+        assert a.num_frames == b.num_frames
+        assert np.array_equal(a.body_vel, b.body_vel) and np.array_equal(a.hinges, b.hinges)
+    assert back["dataset-2_walk_normal_001"].num_frames == clips[1].num_frames
+    split = tmp_path / "test_split.txt"
+    split.write_text("dataset-2/dataset-2_walk_normal_002.bvh\n")
+    train, test = back.split_names(split)
+    assert test == ["dataset-2_walk_normal_002"] and len(train) == 2
+    with pytest.raises(MotionError, match="duplicate clip name"):
+        MotionLibrary([clips[0], clips[0]])
+    with pytest.raises(KeyError, match="no clip named"):
+        back["nope"]
+
+
+def test_resample_keeps_motion_and_branch(clip):
+    up = clip.resample(60.0)
+    assert up.fps == 60.0
+    assert up.num_frames == 2 * (clip.num_frames - 1) + 1
+    # every other frame of the 60 fps clip is an original frame
+    assert np.abs(up.hinges[::2] - clip.hinges).max() < 1e-9
+    assert np.abs(up.body_pos[::2] - clip.body_pos).max() < 1e-9
+    # in-between frames lie between their neighbours (smooth motion, no branch jump)
+    assert np.abs(np.diff(up.hinges, axis=0)).max() <= np.abs(np.diff(clip.hinges, axis=0)).max() * 0.6 + 1e-9
+    down = clip.resample(20.0)
+    assert down.num_frames == int(np.floor(clip.duration * 20 + 1e-6)) + 1
+    assert np.abs(down.hinges[::2] - clip.hinges[::3]).max() < 1e-9
+
+
+def test_local_quat_to_hinges_picks_small_branch_and_stays_continuous():
+    t = np.linspace(0, 1, 40)
+    h = np.zeros((40, 23, 3))
+    h[:, 2, 1] = np.linspace(0.2, 2.6, 40)         # a joint bending past 90 degrees about y
+    h[:, 5, 0] = np.linspace(-3.0, 3.0, 40)        # a full turn about x
+    h[:, 7, 2] = 0.4 * np.sin(6 * t)
+    back = local_quat_to_hinges(rot.quat_from_xyz(h))
+    assert np.abs(back - h.reshape(40, 69)).max() < 1e-8
