@@ -93,13 +93,18 @@ def hinges_to_local_quat(hinges: np.ndarray) -> np.ndarray:
     return rot.quat_from_xyz(h.reshape(h.shape[:-1] + (sk.NUM_JOINTS, 3)))
 
 
-def local_quat_to_hinges(local_quat: np.ndarray, reference: np.ndarray | None = None) -> np.ndarray:
+def local_quat_to_hinges(local_quat: np.ndarray, reference: np.ndarray | None = None, *,
+                         limit_weight: float = 2.0) -> np.ndarray:
     """(T, 23, 4) local rotations -> (T, 69) hinge angles on one continuous branch.
 
-    Without ``reference`` the first frame takes, per joint, the branch with the smaller angles
-    (|a| + |b| + |c| after wrapping to [-pi, pi]); later frames follow the nearest branch
-    (``rotations.unwrap_xyz``).  With ``reference`` (T, 69), every frame takes the branch nearest
-    the reference frame (used when resampling or refining an existing hinge trajectory).
+    Every rotation has two intrinsic x-y-z solutions, (a, b, c) and (a + pi, pi - b, c + pi), each
+    angle also modulo 2 pi.  Without ``reference``, frame by frame and joint by joint the solution
+    is the one minimising  |angles - previous frame's angles|_1 + limit_weight * (how far the
+    angles lie outside the skeleton's hinge limits)_1  (the first frame: distance to zero).  The
+    limit term keeps a joint that passes through gimbal lock (its middle angle at +-90 deg, e.g. a
+    knee bent past 90 deg about y) from leaving it on the mirrored branch (x and z near +-180 deg).
+    With ``reference`` (T, 69), each frame takes the solution nearest the reference frame (used
+    when resampling or refining an existing hinge trajectory).
     """
     q = np.asarray(local_quat, dtype=np.float64)
     T = q.shape[0]
@@ -107,11 +112,27 @@ def local_quat_to_hinges(local_quat: np.ndarray, reference: np.ndarray | None = 
     if reference is not None:
         ref = np.asarray(reference, dtype=np.float64).reshape(T, sk.NUM_JOINTS, 3)
         return nearest_branch(xyz, ref).reshape(T, sk.NUM_HINGES)
-    alt = np.stack([xyz[0, :, 0] + np.pi, np.pi - xyz[0, :, 1], xyz[0, :, 2] + np.pi], axis=-1)
-    alt = (alt + np.pi) % (2 * np.pi) - np.pi
-    take = np.abs(alt).sum(-1) < np.abs(xyz[0]).sum(-1)
-    xyz[0] = np.where(take[:, None], alt, xyz[0])
-    return rot.unwrap_xyz(xyz).reshape(T, sk.NUM_HINGES)
+    lo = sk.HINGE_LIMITS[:, 0].reshape(sk.NUM_JOINTS, 3)
+    hi = sk.HINGE_LIMITS[:, 1].reshape(sk.NUM_JOINTS, 3)
+    alt = np.stack([xyz[..., 0] + np.pi, np.pi - xyz[..., 1], xyz[..., 2] + np.pi], axis=-1)
+    out = np.empty_like(xyz)
+    prev = np.zeros((sk.NUM_JOINTS, 3))
+    two_pi = 2 * np.pi
+    for t in range(T):
+        best, best_c = None, None
+        for cand in (xyz[t], alt[t]):
+            cand = cand - two_pi * np.round((cand - prev) / two_pi)
+            viol = np.maximum(cand - hi, 0.0) + np.maximum(lo - cand, 0.0)
+            c = np.abs(cand - prev).sum(-1) + limit_weight * viol.sum(-1)
+            if best is None:
+                best, best_c = cand, c
+            else:
+                take = c < best_c
+                best = np.where(take[:, None], cand, best)
+                best_c = np.where(take, c, best_c)
+        out[t] = best
+        prev = best
+    return out.reshape(T, sk.NUM_HINGES)
 
 
 def nearest_branch(xyz: np.ndarray, ref: np.ndarray) -> np.ndarray:

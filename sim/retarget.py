@@ -283,11 +283,14 @@ def _min_rotation(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 @dataclass
 class RefineOptions:
-    iterations: int = 6
+    iterations: int = 10
     prior: float = 3e-3          # weight of (hinge - rotation transfer)^2, m^2 per rad^2
     root_prior: float = 1e-3     # weight of the root rotation change, m^2 per rad^2
     limit_weight: float = 0.01   # weight of squared limit violations, m^2 per rad^2
-    damping: float = 1e-4        # Levenberg damping
+    damping: float = 1e-4        # initial Levenberg damping
+    smooth: float = 0.03         # arm joints: weight of |q - mean of its neighbours|^2, m^2 per rad^2
+    smooth_base: float = 0.003   # the same weight for the other joints
+    smooth_radius: int = 5       # neighbours on each side in that mean (triangular weights)
 
 
 @dataclass
@@ -474,24 +477,53 @@ def retarget(motion: BvhMotion, jmap: JointMap, *, name: str | None = None, meta
 
 
 def refine_positions(root_pos: np.ndarray, root_R: np.ndarray, hinges0: np.ndarray, kidx: np.ndarray,
-                     target: np.ndarray, weights: np.ndarray, opt: RefineOptions, *, chunk: int = 256
+                     target: np.ndarray, weights: np.ndarray, opt: RefineOptions, *, chunk: int = 512
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on (root pos 3, root rotation 3, hinges 69) per frame, all frames at once.
 
-    Minimises sum_k w_k |p_k - target_k|^2 + prior |q - q0|^2 + root_prior |log(R R0^T)|^2
-    + limit_weight |limit violation|^2.  A frame's step is kept only where it lowers that frame's
-    cost (else its damping grows tenfold), so no frame ends worse than the rotation transfer.
-    Frames are processed in chunks of ``chunk`` to bound memory.
+    Minimises, per frame, sum_k w_k |p_k - target_k|^2 + prior |q - q0|^2 + root_prior |log(R R0^T)|^2
+    + limit_weight |limit violation|^2 + smooth |q - (q_prev + q_next) / 2|^2, the last with the
+    neighbours of the previous iterate (a Jacobi sweep, so frames stay independent and vectorised):
+    near a hinge singularity (a middle angle near +-90 deg) it trades a little of the unobserved
+    twist for hinge trajectories without jumps.  A frame's step is kept only where it lowers that
+    frame's cost (else its damping grows tenfold).  Frames go in chunks of ``chunk`` (memory).
     """
     T = hinges0.shape[0]
     rp, R, q = root_pos.copy(), root_R.copy(), hinges0.copy()
-    for s in range(0, T, chunk):
-        e = min(T, s + chunk)
-        rp[s:e], R[s:e], q[s:e] = _refine_chunk(rp[s:e], R[s:e], hinges0[s:e], kidx, target[s:e], weights, opt)
+    R0 = root_R.copy()
+    mu = np.full(T, opt.damping)
+    sw = np.sqrt(weights)[None, :, None]
+    arm = np.repeat([b.split("_", 1)[-1] in ("Thorax", "Shoulder", "Elbow", "Wrist", "Hand") for b in sk.JOINT_BODIES], 3)
+    for _ in range(opt.iterations):
+        if (opt.smooth > 0 or opt.smooth_base > 0) and T > 2:
+            m = _neighbour_mean(q, opt.smooth_radius)
+            sm = np.broadcast_to(np.where(arm, opt.smooth, opt.smooth_base), q.shape)
+        else:
+            m, sm = None, None
+        for s in range(0, T, chunk):
+            e = min(T, s + chunk)
+            rp[s:e], R[s:e], q[s:e], mu[s:e] = _lm_step(
+                rp[s:e], R[s:e], q[s:e], R0[s:e], hinges0[s:e], None if m is None else (m[s:e], sm[s:e]),
+                kidx, target[s:e], sw, mu[s:e], opt)
     return rp, R, q
 
 
-def _refine_cost(rp, R, q, R0, q0, kidx, target, sw, opt) -> np.ndarray:
+def _neighbour_mean(q: np.ndarray, radius: int) -> np.ndarray:
+    """Per frame, the triangular-weighted mean of the hinges of the ``radius`` frames on each side
+    (the frame itself excluded; the ends use the frames that exist)."""
+    T = q.shape[0]
+    acc = np.zeros_like(q)
+    wsum = np.zeros((T, 1))
+    for d in range(1, radius + 1):
+        w = radius + 1 - d
+        acc[d:] += w * q[:-d]
+        wsum[d:] += w
+        acc[:-d] += w * q[d:]
+        wsum[:-d] += w
+    return acc / wsum
+
+
+def _refine_cost(rp, R, q, R0, q0, m, kidx, target, sw, opt) -> np.ndarray:
     pos, _, _ = fk_numpy(rp, R, q)
     lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
     c = (((pos[:, kidx] - target) * sw) ** 2).sum(axis=(1, 2))
@@ -500,62 +532,63 @@ def _refine_cost(rp, R, q, R0, q0, kidx, target, sw, opt) -> np.ndarray:
     c += opt.root_prior * (w ** 2).sum(-1)
     viol = np.where(q > hi, q - hi, np.where(q < lo, q - lo, 0.0))
     c += opt.limit_weight * (viol ** 2).sum(-1)
+    if m is not None:
+        c += (m[1] * (q - m[0]) ** 2).sum(-1)
     return c
 
 
-def _refine_chunk(rp, R, q0, kidx, target, weights, opt):
+def _lm_step(rp, R, q, R0, q0, m, kidx, target, sw, mu, opt):
     T = q0.shape[0]
     K = len(kidx)
     n = 6 + sk.NUM_HINGES
-    R0 = R.copy()
-    q = q0.copy()
     lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
-    sw = np.sqrt(weights)[None, :, None]
     desc = _DESC[1:][:, kidx]  # (23, K): joint j moves target k
-    mu = np.full(T, opt.damping)
-    cost = _refine_cost(rp, R, q, R0, q0, kidx, target, sw, opt)
-    for _ in range(opt.iterations):
-        pos, _, axes = fk_numpy(rp, R, q)
-        pk = pos[:, kidx]                                        # (T, K, 3)
-        r = ((pk - target) * sw).reshape(T, 3 * K)
-        J = np.zeros((T, K, 3, n))
-        J[:, :, :, 0:3] = np.eye(3)
-        J[:, :, :, 3:6] = -_skew(pk - rp[:, None])               # root rotation: dp = w x (p - p_root)
-        lever = pk[:, None, :, :] - pos[:, 1:, None, :]          # (T, 23, K, 3) from each joint centre
-        cr = np.cross(axes[:, :, None, :, :], lever[:, :, :, None, :])  # (T, 23, K, 3 axes, 3 xyz)
-        cr = cr * desc[None, :, :, None, None]
-        J[:, :, :, 6:] = np.transpose(cr, (0, 2, 4, 1, 3)).reshape(T, K, 3, sk.NUM_HINGES)
-        J = (J * sw[..., None]).reshape(T, 3 * K, n)
-        H = np.einsum("tin,tim->tnm", J, J)
-        g = np.einsum("tin,ti->tn", J, r)
-        e = rot.quat_to_axis_angle(rot.mat_to_quat(R @ np.swapaxes(R0, -1, -2)))
-        g[:, 3:6] += opt.root_prior * e
-        g[:, 6:] += opt.prior * (q - q0)
-        viol = np.where(q > hi, q - hi, np.where(q < lo, q - lo, 0.0))
-        g[:, 6:] += opt.limit_weight * viol
-        diag = np.zeros((T, n))
-        diag[:, 3:6] = opt.root_prior
-        diag[:, 6:] = opt.prior + opt.limit_weight * (viol != 0.0)
-        pending = np.ones(T, dtype=bool)
-        rp_b, R_b, q_b = rp, R, q  # the linearisation point of this iteration
-        for _try in range(4):
-            Hd = H.copy()
-            Hd[:, np.arange(n), np.arange(n)] += diag + mu[:, None] * (1.0 + H[:, np.arange(n), np.arange(n)])
-            step = -np.linalg.solve(Hd, g[..., None])[..., 0]
-            rp_n = rp_b + step[:, 0:3]
-            R_n = rot.quat_to_mat(rot.axis_angle_to_quat(step[:, 3:6])) @ R_b
-            q_n = q_b + step[:, 6:]
-            cost_n = _refine_cost(rp_n, R_n, q_n, R0, q0, kidx, target, sw, opt)
-            ok = pending & (cost_n < cost)
-            rp = np.where(ok[:, None], rp_n, rp)
-            R = np.where(ok[:, None, None], R_n, R)
-            q = np.where(ok[:, None], q_n, q)
-            cost = np.where(ok, cost_n, cost)
-            mu = np.where(ok, np.maximum(mu * 0.3, 1e-7), np.where(pending, mu * 10.0, mu))
-            pending &= ~ok
-            if not pending.any():
-                break
-    return rp, R, q
+    cost = _refine_cost(rp, R, q, R0, q0, m, kidx, target, sw, opt)
+    pos, _, axes = fk_numpy(rp, R, q)
+    pk = pos[:, kidx]                                        # (T, K, 3)
+    r = ((pk - target) * sw).reshape(T, 3 * K)
+    J = np.zeros((T, K, 3, n))
+    J[:, :, :, 0:3] = np.eye(3)
+    J[:, :, :, 3:6] = -_skew(pk - rp[:, None])               # root rotation: dp = w x (p - p_root)
+    lever = pk[:, None, :, :] - pos[:, 1:, None, :]          # (T, 23, K, 3) from each joint centre
+    cr = np.cross(axes[:, :, None, :, :], lever[:, :, :, None, :])  # (T, 23, K, 3 axes, 3 xyz)
+    cr = cr * desc[None, :, :, None, None]
+    J[:, :, :, 6:] = np.transpose(cr, (0, 2, 4, 1, 3)).reshape(T, K, 3, sk.NUM_HINGES)
+    J = (J * sw[..., None]).reshape(T, 3 * K, n)
+    H = np.einsum("tin,tim->tnm", J, J)
+    g = np.einsum("tin,ti->tn", J, r)
+    e = rot.quat_to_axis_angle(rot.mat_to_quat(R @ np.swapaxes(R0, -1, -2)))
+    g[:, 3:6] += opt.root_prior * e
+    g[:, 6:] += opt.prior * (q - q0)
+    viol = np.where(q > hi, q - hi, np.where(q < lo, q - lo, 0.0))
+    g[:, 6:] += opt.limit_weight * viol
+    diag = np.zeros((T, n))
+    diag[:, 3:6] = opt.root_prior
+    diag[:, 6:] = opt.prior + opt.limit_weight * (viol != 0.0)
+    if m is not None:
+        g[:, 6:] += m[1] * (q - m[0])
+        diag[:, 6:] += m[1]
+    pending = np.ones(T, dtype=bool)
+    rp_b, R_b, q_b = rp, R, q  # the linearisation point
+    ii = np.arange(n)
+    for _try in range(4):
+        Hd = H.copy()
+        Hd[:, ii, ii] += diag + mu[:, None] * (1.0 + H[:, ii, ii])
+        step = -np.linalg.solve(Hd, g[..., None])[..., 0]
+        rp_n = rp_b + step[:, 0:3]
+        R_n = rot.quat_to_mat(rot.axis_angle_to_quat(step[:, 3:6])) @ R_b
+        q_n = q_b + step[:, 6:]
+        cost_n = _refine_cost(rp_n, R_n, q_n, R0, q0, m, kidx, target, sw, opt)
+        ok = pending & (cost_n < cost)
+        rp = np.where(ok[:, None], rp_n, rp)
+        R = np.where(ok[:, None, None], R_n, R)
+        q = np.where(ok[:, None], q_n, q)
+        cost = np.where(ok, cost_n, cost)
+        mu = np.where(ok, np.maximum(mu * 0.3, 1e-7), np.where(pending, mu * 10.0, mu))
+        pending &= ~ok
+        if not pending.any():
+            break
+    return rp, R, q, mu
 
 
 def _skew(v: np.ndarray) -> np.ndarray:

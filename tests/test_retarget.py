@@ -42,7 +42,8 @@ def test_refinement_pulls_joints_onto_the_targets():
     kidx = np.arange(sk.NUM_BODIES)
     R0 = rot.quat_to_mat(clip.root_quat)
     before = np.linalg.norm(fk_numpy(clip.root_pos, R0, h0)[0] - clip.body_pos, axis=-1)
-    rp, R, h = refine_positions(clip.root_pos, R0, h0, kidx, clip.body_pos, np.ones(sk.NUM_BODIES), RefineOptions())
+    opt = RefineOptions(smooth=0.0, smooth_base=0.0)
+    rp, R, h = refine_positions(clip.root_pos, R0, h0, kidx, clip.body_pos, np.ones(sk.NUM_BODIES), opt)
     after = np.linalg.norm(fk_numpy(rp, R, h)[0] - clip.body_pos, axis=-1)
     assert before.mean() > 0.03
     assert after.mean() < 0.1 * before.mean() and after.max() < 0.02
