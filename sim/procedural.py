@@ -49,23 +49,23 @@ def _ident_quat(T: int) -> np.ndarray:
 
 
 def stand(duration: float = 3.0, fps: float = 30.0, *, sway: float = 0.0) -> MotionClip:
-    """Standing still, arms at the sides; optional gentle sway (rad of ankle/hip counter-rotation)."""
+    """Standing still, arms at the sides; ``sway`` (rad) rocks the straight body about the ankles
+    (forward-backward, 0.25 Hz) with the feet flat on the floor."""
     T = max(1, int(round(duration * fps)) + 1)
     t = np.arange(T) / fps
     h = _rest_hinges(T)
     root = np.zeros((T, 3))
     root[:, 2] = sk.standing_height()
     if sway:
+        # inverted-pendulum sway: the straight body rotates about the ankle axis, feet stay flat
         s = sway * np.sin(2 * np.pi * 0.25 * t)
         for side in ("L", "R"):
-            h[:, _h(f"{side}_Ankle", "y")] = s
-            h[:, _h(f"{side}_Hip", "y")] = -s
-        # the pelvis follows the ankles' rotation about the ankle joints (feet stay flat)
+            h[:, _h(f"{side}_Ankle", "y")] = -s
+        # the pelvis turns by s about the axis through the two ankle joints (y)
         ank = fk_numpy(np.array([[0, 0, sk.standing_height()]]), np.eye(3)[None], np.zeros((1, sk.NUM_HINGES)))[0][0]
         ankle_mid = 0.5 * (ank[sk.BODY_INDEX["L_Ankle"]] + ank[sk.BODY_INDEX["R_Ankle"]])
-        lever = np.array([0, 0, sk.standing_height()]) - ankle_mid
-        root = ankle_mid + np.stack([lever[2] * np.sin(s), np.zeros(T), lever[2] * np.cos(s)], axis=1)
         quat = rot.quat_from_axis("y", s)
+        root = ankle_mid + rot.quat_rotate(quat, np.array([0, 0, sk.standing_height()]) - ankle_mid)
         return MotionClip.from_hinges("stand", fps, root, quat, h, {"content": "stand", "source": "procedural"})
     return MotionClip.from_hinges("stand", fps, root, _ident_quat(T), h, {"content": "stand", "source": "procedural"})
 

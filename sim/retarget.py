@@ -189,6 +189,11 @@ def default_map_path() -> Path:
 
 
 def load_map(path: str | Path | None = None) -> JointMap:
+    """A joint map: a TOML path, None for the shipped Bandai-Namco map, or "identity" for BVH
+    files of our own skeleton as ``clip_to_bvh`` / ``physhmr motion export-bvh`` write them
+    (Y-up, centimetres)."""
+    if path is not None and str(path) == "identity":
+        return JointMap.identity(up="y", units="cm")
     return JointMap.from_toml(path if path is not None else default_map_path())
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import mujoco
 import numpy as np
@@ -156,3 +157,72 @@ def test_local_quat_to_hinges_picks_small_branch_and_stays_continuous():
     h[:, 7, 2] = 0.4 * np.sin(6 * t)
     back = local_quat_to_hinges(rot.quat_from_xyz(h))
     assert np.abs(back - h.reshape(40, 69)).max() < 1e-8
+
+
+# --- command line -------------------------------------------------------------------------------
+
+def test_cli_import_export_and_info(tmp_path, capsys):
+    from physhmr.runtime.cli import main
+    from physhmr.sim.bvh import write_bvh
+    from physhmr.sim.retarget import clip_to_bvh
+
+    folder = tmp_path / "bvh"
+    for s in (1, 2):
+        write_bvh(folder / f"clip{s}.bvh", clip_to_bvh(random_motion(seed=s, duration=0.4)))
+    good = (folder / "clip1.bvh").read_text().splitlines()
+    (folder / "broken.bvh").write_text("\n".join(good[:-2]) + "\n")
+    split = tmp_path / "split.txt"
+    split.write_text("bvh/clip2.bvh\n")
+    out = tmp_path / "lib.npz"
+    rc = main(["motion", "import", str(folder), "--map", "identity", "--out", str(out), "--quiet",
+               "--split", str(split), "--exclude-split", "--no-refine"])
+    err = capsys.readouterr().err
+    assert rc == 0
+    assert "skipped" in err and "broken.bvh" in err and "truncated" in err
+    lib = MotionLibrary.load(out)
+    assert lib.names == ["clip1"]
+    assert np.abs(lib["clip1"].hinges - random_motion(seed=1, duration=0.4).hinges).max() < 1e-4
+    assert main(["motion", "info", str(out), "--list"]) == 0
+    assert "clip1" in capsys.readouterr().out
+    bvh = tmp_path / "back.bvh"
+    assert main(["motion", "export-bvh", str(out), "--clip", "clip1", "--out", str(bvh)]) == 0
+    assert bvh.read_text().startswith("HIERARCHY")
+    # errors are one line, no traceback
+    assert main(["motion", "render", str(out), "--clip", "nope", "--out", str(tmp_path / "x.mp4")]) == 2
+    assert "no clip named 'nope'" in capsys.readouterr().err
+    assert main(["motion", "import", str(tmp_path / "missing"), "--out", str(out)]) == 2
+
+
+def _gl_backend() -> str | None:
+    import subprocess
+    import sys
+    probe = ("import mujoco; m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><geom size=\".1\"/>"
+             "</worldbody></mujoco>'); r = mujoco.Renderer(m, 16, 16)")
+    for gl in ("egl", "osmesa"):
+        env = dict(os.environ, MUJOCO_GL=gl)
+        try:
+            if subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, timeout=60).returncode == 0:
+                return gl
+        except subprocess.TimeoutExpired:
+            continue
+    return None
+
+
+def test_cli_render_writes_an_mp4(tmp_path):
+    import subprocess
+    import sys
+    gl = _gl_backend()
+    if gl is None:
+        pytest.skip("no offscreen OpenGL backend works here (tried MUJOCO_GL=egl and osmesa)")
+    from physhmr.sim.procedural import walk
+    clip = walk(duration=0.5).save(tmp_path / "walk.npz")
+    out = tmp_path / "walk.mp4"
+    r = subprocess.run([sys.executable, "-m", "physhmr.runtime.cli", "motion", "render", str(clip), "--out", str(out),
+                        "--width", "160", "--height", "120"], env=dict(os.environ, MUJOCO_GL=gl),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    import cv2
+    cap = cv2.VideoCapture(str(out))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 16
+    ok, frame = cap.read()
+    assert ok and frame.shape == (120, 160, 3) and frame.std() > 5  # not a blank image

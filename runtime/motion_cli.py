@@ -1,0 +1,230 @@
+"""``physhmr motion ...``: import BVH into a motion library, inspect it, render or export clips.
+
+- ``physhmr motion import <bvh or folder>... --map TOML --out lib.npz`` (Bandai map by default;
+  ``--split test_split.txt --exclude-split`` / ``--only-split``); a folder import reports bad files
+  and keeps the good ones.
+- ``physhmr motion info lib.npz``: clips, frames, content counts.
+- ``physhmr motion render lib.npz --clip NAME --out clip.mp4``: kinematic playback, offscreen
+  MuJoCo (MUJOCO_GL=egl or osmesa), shadows and reflections off, written with OpenCV 'mp4v'.
+- ``physhmr motion export-bvh lib.npz --clip NAME --out clip.bvh``: our skeleton as BVH.
+
+Heavy imports (mujoco, OpenCV) happen inside the commands, so ``physhmr --help`` stays fast and
+``MUJOCO_GL`` can still be chosen before mujoco loads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections import Counter
+from pathlib import Path
+
+from .cli import CLIError
+
+
+def _cli_error(msg: str) -> CLIError:
+    return CLIError(msg)
+
+
+def collect_bvh(inputs: list[str]) -> list[Path]:
+    """Files given directly, plus every ``*.bvh`` below the given folders (sorted)."""
+    out: list[Path] = []
+    for s in inputs:
+        p = Path(s)
+        if p.is_dir():
+            out += sorted(p.rglob("*.bvh"))
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise _cli_error(f"{p}: no such file or folder")
+    seen, uniq = set(), []
+    for p in out:
+        if p.resolve() not in seen:
+            seen.add(p.resolve())
+            uniq.append(p)
+    return uniq
+
+
+def _import(args: argparse.Namespace) -> int:
+    from physhmr.sim.motion import MotionLibrary, in_split, read_split_file
+    from physhmr.sim.retarget import RefineOptions, RetargetError, import_many, load_map
+
+    paths = collect_bvh(args.inputs)
+    if args.split:
+        entries = read_split_file(args.split)
+        if args.only_split:
+            paths = [p for p in paths if in_split(p.stem, str(p), entries)]
+        elif args.exclude_split:
+            paths = [p for p in paths if not in_split(p.stem, str(p), entries)]
+    elif args.only_split or args.exclude_split:
+        raise _cli_error("--only-split / --exclude-split need --split FILE")
+    if not paths:
+        raise _cli_error("no BVH files to import")
+    try:
+        jmap = load_map(args.map)
+    except RetargetError as exc:
+        raise _cli_error(str(exc)) from None
+    refine = None if args.no_refine else RefineOptions(iterations=args.iterations)
+    rep = import_many(paths, jmap, refine=refine, fps=args.fps, progress=not args.quiet)
+    for path, msg in rep.failures:
+        print(f"skipped {path}: {msg}", file=sys.stderr)
+    if not rep.results:
+        raise _cli_error(f"none of the {len(paths)} files imported")
+    lib = MotionLibrary(r.clip for r in rep.results)
+    lib.save(args.out)
+    import numpy as np
+    err = np.concatenate([r.error_refined.ravel() for r in rep.results])
+    print(f"wrote {args.out}: {len(lib)} clips, {lib.total_frames} frames ({lib.total_seconds / 60:.1f} min) "
+          f"in {rep.seconds:.0f} s; {len(rep.failures)} file(s) skipped; "
+          f"joint error mean {err.mean() * 100:.2f} cm, max {err.max() * 100:.1f} cm")
+    return 0 if not rep.failures else 1 if args.strict else 0
+
+
+def _load_clip(path: str, name: str | None):
+    import numpy as np
+
+    from physhmr.sim.motion import MotionClip, MotionError, MotionLibrary
+    try:
+        z = np.load(path, allow_pickle=False)
+        fmt = json.loads(str(z["header"])).get("format") if "header" in z else None
+    except (OSError, ValueError) as exc:
+        raise _cli_error(f"{path}: cannot read: {exc}") from None
+    try:
+        if fmt == "physhmr.motion_clip":
+            return MotionClip.load(path)
+        lib = MotionLibrary.load(path)
+    except MotionError as exc:
+        raise _cli_error(str(exc)) from None
+    if name is None:
+        raise _cli_error(f"{path} holds {len(lib)} clips; choose one with --clip (e.g. {lib.names[0]})")
+    try:
+        return lib[name]
+    except KeyError:
+        close = [n for n in lib.names if name.lower() in n.lower()][:5]
+        hint = f"; similar: {', '.join(close)}" if close else ""
+        raise _cli_error(f"{path}: no clip named {name!r}{hint}") from None
+
+
+def _info(args: argparse.Namespace) -> int:
+    from physhmr.sim.motion import MotionError, MotionLibrary
+    try:
+        lib = MotionLibrary.load(args.library)
+    except MotionError as exc:
+        raise _cli_error(str(exc)) from None
+    print(f"{args.library}: {len(lib)} clips, {lib.total_frames} frames, {lib.total_seconds / 60:.1f} min")
+    contents = Counter(c.meta.get("content", "?") for c in lib)
+    print("content: " + ", ".join(f"{k} {v}" for k, v in sorted(contents.items())))
+    if args.list:
+        for c in lib:
+            print(f"  {c.name}  {c.num_frames} frames @ {c.fps:g} fps")
+    return 0
+
+
+def render_clip(clip, out: str | Path, *, width: int = 640, height: int = 480, fps: float | None = None,
+                distance: float = 3.5, azimuth: float = 135.0, elevation: float = -15.0) -> Path:
+    """Render kinematic playback of a clip to an mp4 (offscreen MuJoCo, tracking camera).
+
+    MUJOCO_GL must name a working offscreen backend (egl, osmesa) before mujoco is first imported.
+    """
+    import cv2
+    import mujoco
+    import numpy as np
+
+    from physhmr.sim.humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT, build_model
+
+    model = build_model()
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+    data = mujoco.MjData(model)
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as exc:  # mujoco raises several types when no GL context can be made
+        raise _cli_error(f"offscreen rendering unavailable with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: {exc}; "
+                         f"try MUJOCO_GL=egl or MUJOCO_GL=osmesa") from None
+    model.vis.headlight.ambient[:] = 0.45
+    model.vis.headlight.diffuse[:] = 0.6
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE   # follows the pelvis (set per frame), fixed angles
+    cam.distance, cam.azimuth, cam.elevation = distance, azimuth, elevation
+    opt = mujoco.MjvOption()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), float(fps or clip.fps), (width, height))
+    if not writer.isOpened():
+        raise _cli_error(f"{out}: OpenCV cannot open an 'mp4v' writer")
+    try:
+        for t in range(clip.num_frames):
+            data.qpos[ROOT_POS] = clip.root_pos[t]
+            data.qpos[ROOT_QUAT] = clip.root_quat[t]
+            data.qpos[HINGE_QPOS] = clip.hinges[t]
+            mujoco.mj_kinematics(model, data)
+            cam.lookat[:] = [clip.root_pos[t, 0], clip.root_pos[t, 1], 0.9]
+            renderer.update_scene(data, camera=cam, scene_option=opt)
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            rgb = renderer.render()
+            writer.write(np.ascontiguousarray(rgb[:, :, ::-1]))
+    finally:
+        writer.release()
+        renderer.close()
+    return out
+
+
+def _render(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+    clip = _load_clip(args.library, args.clip)
+    out = render_clip(clip, args.out, width=args.width, height=args.height)
+    print(f"wrote {out}: {clip.num_frames} frames of {clip.name} at {clip.fps:g} fps")
+    return 0
+
+
+def _export_bvh(args: argparse.Namespace) -> int:
+    from physhmr.sim.bvh import write_bvh
+    from physhmr.sim.retarget import clip_to_bvh
+    clip = _load_clip(args.library, args.clip)
+    out = write_bvh(args.out, clip_to_bvh(clip, up=args.up, units=args.units))
+    print(f"wrote {out}: {clip.num_frames} frames of {clip.name}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("motion", help="motion clips: BVH import, library, rendering")
+    s = p.add_subparsers(dest="motion_command", metavar="MOTION_COMMAND", required=True)
+
+    i = s.add_parser("import", help="retarget BVH files (or folders of them) into a motion library .npz")
+    i.add_argument("inputs", nargs="+", help="BVH files and/or folders (searched recursively)")
+    i.add_argument("--map", default=None, help="joint map TOML (default: the shipped Bandai-Namco map; 'identity' for BVH of our own skeleton)")
+    i.add_argument("--out", required=True, help="output library .npz")
+    i.add_argument("--fps", type=float, default=30.0, help="resample every clip to this rate (default 30)")
+    i.add_argument("--split", default=None, help="split file (one BVH path per line), e.g. test_split.txt")
+    g = i.add_mutually_exclusive_group()
+    g.add_argument("--exclude-split", action="store_true", help="import only files NOT in --split")
+    g.add_argument("--only-split", action="store_true", help="import only files in --split")
+    i.add_argument("--iterations", type=int, default=10, help="position-refinement iterations (default 10)")
+    i.add_argument("--no-refine", action="store_true", help="skip the position refinement (rotation transfer only)")
+    i.add_argument("--strict", action="store_true", help="exit 1 when any file was skipped")
+    i.add_argument("--quiet", action="store_true", help="no progress bar")
+    i.set_defaults(func=_import)
+
+    n = s.add_parser("info", help="summarise a motion library")
+    n.add_argument("library")
+    n.add_argument("--list", action="store_true", help="list every clip")
+    n.set_defaults(func=_info)
+
+    r = s.add_parser("render", help="render a clip's kinematic playback to mp4 (offscreen MuJoCo)")
+    r.add_argument("library", help="library .npz or single-clip .npz")
+    r.add_argument("--clip", default=None, help="clip name (needed for a library)")
+    r.add_argument("--out", required=True, help="output .mp4")
+    r.add_argument("--width", type=int, default=640)
+    r.add_argument("--height", type=int, default=480)
+    r.set_defaults(func=_render)
+
+    e = s.add_parser("export-bvh", help="write a clip as BVH of our skeleton")
+    e.add_argument("library", help="library .npz or single-clip .npz")
+    e.add_argument("--clip", default=None)
+    e.add_argument("--out", required=True)
+    e.add_argument("--up", choices=("y", "z"), default="y", help="up axis of the written file (default y)")
+    e.add_argument("--units", choices=("cm", "m"), default="cm")
+    e.set_defaults(func=_export_bvh)
