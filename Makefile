@@ -31,7 +31,7 @@ demo: gl $(STAMP)
 	$(BIN)/physhmr demo --out out/demo
 
 test: gl $(STAMP)
-	$(BIN)/python -m pytest -q -p no:cacheprovider
+	$(BIN)/python -m pytest -p no:cacheprovider
 
 bench: $(STAMP)
 	$(BIN)/python bench/sim.py

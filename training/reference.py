@@ -35,7 +35,7 @@ class ReferenceBank:
             raise ValueError("ReferenceBank: no clips")
         fps = PHYSICS_SPEC.control_hz
         for c in clips:
-            if abs(float(c.fps) - fps) > 1e-6:
+            if abs(float(c.fps) - fps) > 1e-3 * fps:
                 raise ValueError(f"ReferenceBank: clip {c.name!r} is at {c.fps} fps; resample to {fps} first")
             if len(c.hinges) < 3:
                 raise ValueError(f"ReferenceBank: clip {c.name!r} has only {len(c.hinges)} frames")
