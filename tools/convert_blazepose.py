@@ -10,7 +10,8 @@ project dependencies; run it from a throwaway virtual environment::
         --wheel /tmp/mp/mediapipe-0.10.21-cp311-cp311-manylinux_2_28_x86_64.whl \
         --out runtime/models/blazepose
 
-It writes ``pose_detection.onnx`` and ``pose_landmark_full.onnx`` (float32, NHWC input, same
+With ``--extract-tflite DIR`` it only copies the original tflite files (the parity tests' reference,
+run there through ai-edge-litert). It writes ``pose_detection.onnx`` and ``pose_landmark_full.onnx`` (float32, NHWC input, same
 input/output names as the tflite files) and prints the largest output difference between the
 ONNX model on onnxruntime and the tflite model on TensorFlow Lite's interpreter.
 
@@ -255,12 +256,30 @@ def convert(cfg: ConvertConfig) -> None:
                 raise RuntimeError(f"{stem}: ONNX output differs from tflite by {rel:.3g} (relative)")
 
 
+def extract_tflite(wheel: Path, out: Path) -> None:
+    """Copy the original tflite files out of the wheel (reference models for parity tests)."""
+    if not wheel.is_file():
+        raise FileNotFoundError(f"mediapipe wheel not found: {wheel}")
+    out.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(wheel) as zf:
+        for stem, member in MODELS.items():
+            target = out / f"{stem}.tflite"
+            target.write_bytes(zf.read(member))
+            print(f"wrote {target}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--wheel", type=Path, required=True, help="mediapipe==0.10.21 wheel file")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "runtime/models/blazepose")
     p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--extract-tflite", type=Path, metavar="DIR",
+                   help="only copy the two original .tflite files to DIR (for the parity tests, which read "
+                        "PHYSHMR_BLAZEPOSE_TFLITE or ~/.cache/physhmr/blazepose_tflite); needs no TensorFlow")
     a = p.parse_args(argv)
+    if a.extract_tflite is not None:
+        extract_tflite(a.wheel, a.extract_tflite)
+        return 0
     convert(ConvertConfig(wheel=a.wheel, out=a.out, opset=a.opset))
     return 0
 

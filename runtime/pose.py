@@ -1,0 +1,299 @@
+"""BlazePose (detector + full landmark model) on onnxruntime: one tracked person per frame.
+
+Pipeline, following MediaPipe's pose graphs (see ``blazepose_geometry`` for the constants):
+
+1. *Detect* (only when not tracking): letterbox the frame to 224 x 224 in [-1, 1], run the SSD
+   detector, decode 2254 anchors, weighted NMS, pick one person (the one continuing the previous
+   track if any, else the best score), ROI from its alignment keypoints.
+2. *Landmarks*: warp the rotated square ROI to 256 x 256 in [0, 1], run the landmark model, refine
+   x, y from the heatmap, map the 39 landmarks back to image pixels; visibility and presence are
+   sigmoids; world landmarks (metres, hip-centred) are rotated back by the ROI angle, so they are
+   camera-aligned (x right, y down, z away from the camera).
+3. *Track*: the next frame's ROI comes from the auxiliary landmarks 33 (hip centre) and 34 (scale
+   point). When the pose score drops below ``min_pose_score`` the track is lost and the detector runs
+   again on the same frame.
+
+All inference goes through onnxruntime; ``models=`` accepts any callables with the same
+input/output names (the parity tests pass the original tflite models through ai-edge-litert).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+import cv2
+import numpy as np
+
+from physhmr.runtime.blazepose_geometry import (
+    DETECTOR_INPUT,
+    LANDMARK_INPUT,
+    Detection,
+    Roi,
+    box_iou,
+    decode_detections,
+    refine_from_heatmap,
+    roi_from_alignment,
+    rotation2,
+    ssd_anchors,
+    weighted_nms,
+)
+
+MODEL_DIR = Path(__file__).resolve().parent / "models" / "blazepose"
+DETECTOR_FILE = "pose_detection.onnx"
+LANDMARK_FILE = "pose_landmark_full.onnx"
+
+NUM_LANDMARKS = 33
+NUM_MODEL_LANDMARKS = 39  # 33 body + hip-centre/scale auxiliaries (33, 34) + 4 unused
+LANDMARK_NAMES = (
+    "nose", "left_eye_inner", "left_eye", "left_eye_outer", "right_eye_inner", "right_eye",
+    "right_eye_outer", "left_ear", "right_ear", "mouth_left", "mouth_right", "left_shoulder",
+    "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_pinky",
+    "right_pinky", "left_index", "right_index", "left_thumb", "right_thumb", "left_hip", "right_hip",
+    "left_knee", "right_knee", "left_ankle", "right_ankle", "left_heel", "right_heel",
+    "left_foot_index", "right_foot_index",
+)
+LANDMARK_INDEX = {n: i for i, n in enumerate(LANDMARK_NAMES)}
+
+
+def _left_right_permutation() -> np.ndarray:
+    perm = np.arange(NUM_LANDMARKS)
+    for i, name in enumerate(LANDMARK_NAMES):
+        for a, b in (("left", "right"), ("right", "left")):
+            if a in name:
+                perm[i] = LANDMARK_INDEX[name.replace(a, b)]
+    return perm
+
+
+MIRROR_PERMUTATION = _left_right_permutation()
+
+InferenceFn = Callable[[np.ndarray], Mapping[str, np.ndarray]]
+
+
+@dataclass
+class PoseConfig:
+    """Options of the pose pipeline."""
+
+    model_dir: Path = MODEL_DIR
+    """Folder holding pose_detection.onnx and pose_landmark_full.onnx."""
+    threads: int = 2
+    """onnxruntime intra-op threads per model (spinning is disabled)."""
+    min_detection_score: float = 0.5
+    """Detector score threshold (MediaPipe's min_score_thresh)."""
+    nms_iou: float = 0.3
+    """IoU above which detections are merged by weighted NMS."""
+    min_pose_score: float = 0.5
+    """Landmark model pose-presence score below which the track is lost."""
+    refine_heatmap: bool = True
+    """Refine landmark x, y from the landmark model's heatmap (as MediaPipe does)."""
+    mirror: bool = False
+    """Flip each frame horizontally and swap left/right labels (webcam selfie view)."""
+    identity_min_iou: float = 0.1
+    """On re-detection with a previous track, prefer detections overlapping its last box by this IoU."""
+    track_memory_s: float = 1.0
+    """How long a lost track's box is remembered for choosing the same person again."""
+
+
+@dataclass
+class PoseResult:
+    """One frame's pose. Pixel coordinates use OpenCV's convention (pixel centres at integers)."""
+
+    found: bool
+    landmarks_px: np.ndarray  # (33, 2) float32, image pixels (of the mirrored image if mirror)
+    landmarks_z: np.ndarray  # (33,) float32, depth relative to the hips, in pixels (MediaPipe's z)
+    confidence: np.ndarray  # (33,) float32, visibility (sigmoid)
+    presence: np.ndarray  # (33,) float32, presence (sigmoid)
+    world: np.ndarray  # (33, 3) float32, metres, hip-centred, camera-aligned (x right, y down)
+    box: np.ndarray  # (4,) float32 x0 y0 x1 y1 around the 33 landmarks
+    score: float  # pose presence score of the landmark model
+    roi: Roi | None
+    detected: bool  # whether the detector ran on this frame
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @staticmethod
+    def empty(timings_ms: dict[str, float], detected: bool) -> "PoseResult":
+        z = np.zeros
+        return PoseResult(False, z((NUM_LANDMARKS, 2), np.float32), z(NUM_LANDMARKS, np.float32),
+                          z(NUM_LANDMARKS, np.float32), z(NUM_LANDMARKS, np.float32),
+                          z((NUM_LANDMARKS, 3), np.float32), z(4, np.float32), 0.0, None, detected,
+                          timings_ms)
+
+
+class OnnxModel:
+    """An onnxruntime session with deliberate threading: ``threads`` intra-op, no spinning."""
+
+    def __init__(self, path: Path, threads: int):
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"BlazePose model not found: {path} (see runtime/models/blazepose/NOTICE.md)")
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        so.add_session_config_entry("session.inter_op.allow_spinning", "0")
+        self.session = ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+        self.input_name = self.session.get_inputs()[0].name
+        self.output_names = [o.name for o in self.session.get_outputs()]
+
+    def __call__(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        return dict(zip(self.output_names, self.session.run(None, {self.input_name: x})))
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+class PoseEstimator:
+    """BlazePose with single-person tracking. Call :meth:`process` on consecutive BGR frames."""
+
+    def __init__(self, config: PoseConfig | None = None,
+                 models: tuple[InferenceFn, InferenceFn] | None = None):
+        self.config = config or PoseConfig()
+        if models is None:
+            d = Path(self.config.model_dir)
+            models = (OnnxModel(d / DETECTOR_FILE, self.config.threads),
+                      OnnxModel(d / LANDMARK_FILE, self.config.threads))
+        self.detector, self.landmarker = models
+        self.anchors = ssd_anchors()
+        self._det_buf = np.empty((1, DETECTOR_INPUT, DETECTOR_INPUT, 3), np.float32)
+        self._lm_buf = np.empty((1, LANDMARK_INPUT, LANDMARK_INPUT, 3), np.float32)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the track (next frame runs the detector)."""
+        self._roi: Roi | None = None
+        self._last_box: np.ndarray | None = None
+        self._last_seen: float = -math.inf
+        self._frame_shape: tuple[int, int] | None = None
+
+    # ----- detection ------------------------------------------------------------------------
+    def detect(self, image_bgr: np.ndarray) -> list[Detection]:
+        """All persons the detector finds in the frame (after NMS), best score first."""
+        h, w = image_bgr.shape[:2]
+        s = DETECTOR_INPUT / max(h, w)
+        pad_x = (DETECTOR_INPUT - w * s) / 2
+        pad_y = (DETECTOR_INPUT - h * s) / 2
+        # image index -> input index, letterboxed: corner_in = corner_img * s + pad
+        m = np.array([[s, 0, pad_x + 0.5 * s - 0.5], [0, s, pad_y + 0.5 * s - 0.5]])
+        crop = cv2.warpAffine(image_bgr, m, (DETECTOR_INPUT, DETECTOR_INPUT), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        x = self._det_buf
+        x[0] = crop[..., ::-1]
+        x *= 1.0 / 127.5
+        x -= 1.0
+        out = self.detector(x)
+        boxes, kps, scores = decode_detections(out["Identity"], out["Identity_1"], self.anchors,
+                                               self.config.min_detection_score)
+        dets = []
+        for score, box, kp in weighted_nms(boxes, kps, scores, self.config.nms_iou):
+            # normalised input coords -> image pixel indices
+            bx = (box.reshape(2, 2) * DETECTOR_INPUT - [pad_x, pad_y]) / s - 0.5
+            kx = (kp * DETECTOR_INPUT - [pad_x, pad_y]) / s - 0.5
+            dets.append(Detection(score, bx.reshape(4).astype(np.float32), kx.astype(np.float32)))
+        return dets
+
+    def _choose(self, dets: list[Detection], now: float) -> Detection | None:
+        if not dets:
+            return None
+        if self._last_box is not None and now - self._last_seen <= self.config.track_memory_s and len(dets) > 1:
+            ious = box_iou(self._last_box, np.stack([d.box for d in dets]))
+            best = int(np.argmax(ious))
+            if ious[best] >= self.config.identity_min_iou:
+                return dets[best]
+        return dets[0]
+
+    # ----- landmarks ------------------------------------------------------------------------
+    def landmarks(self, image_bgr: np.ndarray, roi: Roi) -> dict[str, np.ndarray]:
+        """Run the landmark model on ``roi``; returns the 39 landmarks in image pixels and more."""
+        a = roi.crop_to_image(LANDMARK_INPUT)
+        crop = cv2.warpAffine(image_bgr, a, (LANDMARK_INPUT, LANDMARK_INPUT),
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        x = self._lm_buf
+        x[0] = crop[..., ::-1]
+        x *= 1.0 / 255.0
+        out = self.landmarker(x)
+        raw = out["Identity"].reshape(NUM_MODEL_LANDMARKS, 5)
+        score = float(np.asarray(out["Identity_1"]).reshape(-1)[0])
+        xy = raw[:, :2] / LANDMARK_INPUT
+        if self.config.refine_heatmap:
+            xy = refine_from_heatmap(xy, out["Identity_3"][0])
+        crop_idx = xy * LANDMARK_INPUT - 0.5  # corner convention -> crop pixel indices
+        px = crop_idx @ a[:, :2].T + a[:, 2]
+        world = out["Identity_4"].reshape(NUM_MODEL_LANDMARKS, 3)[:NUM_LANDMARKS].copy()
+        world[:, :2] = world[:, :2] @ rotation2(roi.angle).T
+        sig = lambda v: 1.0 / (1.0 + np.exp(-v))  # noqa: E731
+        return {"px": px, "z": raw[:, 2] / LANDMARK_INPUT * roi.size, "visibility": sig(raw[:, 3]),
+                "presence": sig(raw[:, 4]), "world": world, "score": score,
+                "segmentation": out["Identity_2"][0, :, :, 0], "crop_to_image": a}
+
+    def person_mask(self, image_bgr: np.ndarray, roi: Roi) -> np.ndarray:
+        """Person segmentation probability (H, W) float32 from the landmark model on ``roi``."""
+        lm = self.landmarks(image_bgr, roi)
+        h, w = image_bgr.shape[:2]
+        prob = (0.5 * (1.0 + np.tanh(0.5 * lm["segmentation"]))).astype(np.float32)  # sigmoid, no overflow
+        return cv2.warpAffine(prob, lm["crop_to_image"], (w, h), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    # ----- frame ------------------------------------------------------------------------------
+    def process(self, image_bgr: np.ndarray, timestamp: float | None = None) -> PoseResult:
+        """Pose of the tracked person in one BGR uint8 frame (H, W, 3)."""
+        if not isinstance(image_bgr, np.ndarray) or image_bgr.ndim != 3 or image_bgr.shape[2] != 3 \
+                or image_bgr.dtype != np.uint8:
+            desc = (f"{image_bgr.dtype} {image_bgr.shape}" if isinstance(image_bgr, np.ndarray)
+                    else type(image_bgr).__name__)
+            raise ValueError(f"PoseEstimator.process expects a BGR uint8 image (H, W, 3), got {desc}")
+        t_start = time.perf_counter()
+        now = time.monotonic() if timestamp is None else float(timestamp)
+        if self.config.mirror:
+            image_bgr = cv2.flip(image_bgr, 1)
+        shape = image_bgr.shape[:2]
+        if self._frame_shape is not None and shape != self._frame_shape:
+            self.reset()  # a new stream / resolution: tracking state is meaningless
+        self._frame_shape = shape
+        timings = {"detector": 0.0, "landmark": 0.0}
+        detected = False
+        lm = None
+        for attempt in range(2):
+            if self._roi is None:
+                t0 = time.perf_counter()
+                det = self._choose(self.detect(image_bgr), now)
+                timings["detector"] += _ms(t0)
+                detected = True
+                if det is None:
+                    break
+                self._roi = roi_from_alignment(det.keypoints[0], det.keypoints[1])
+            t0 = time.perf_counter()
+            lm = self.landmarks(image_bgr, self._roi)
+            timings["landmark"] += _ms(t0)
+            if lm["score"] >= self.config.min_pose_score:
+                break
+            lm = None
+            self._roi = None  # lost: re-detect on this same frame, once
+            if detected:
+                break
+        if lm is None:
+            timings["total"] = _ms(t_start)
+            return PoseResult.empty(timings, detected)
+        roi = self._roi
+        self._roi = roi_from_alignment(lm["px"][33], lm["px"][34])
+        n = NUM_LANDMARKS
+        px, z, vis, pres, world = lm["px"][:n], lm["z"][:n], lm["visibility"][:n], lm["presence"][:n], lm["world"]
+        box = np.concatenate([px.min(0), px.max(0)])
+        self._last_box, self._last_seen = box, now
+        if self.config.mirror:
+            p = MIRROR_PERMUTATION
+            px, z, vis, pres, world = px[p], z[p], vis[p], pres[p], world[p]
+        timings["total"] = _ms(t_start)
+        f32 = np.float32
+        return PoseResult(True, px.astype(f32), z.astype(f32), vis.astype(f32), pres.astype(f32),
+                          world.astype(f32), box.astype(f32), lm["score"], roi, detected, timings)
