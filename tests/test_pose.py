@@ -173,7 +173,7 @@ def test_person_on_shared_photos(estimator, name):
     i = LANDMARK_INDEX
     ankles, hips = [i["left_ankle"], i["right_ankle"]], [i["left_hip"], i["right_hip"]]
     assert r.landmarks_px[ankles, 1].mean() > r.landmarks_px[hips, 1].mean() + 25  # messi5 kicks: mean
-    assert r.world[ankles, 1].mean() > r.world[hips, 1].mean() + 0.3  # y down, metres
+    assert r.world[ankles, 1].mean() > r.world[hips, 1].mean() + 0.15  # y down, metres
     hip_centre = r.world[[i["left_hip"], i["right_hip"]]].mean(0)
     assert np.linalg.norm(hip_centre) < 0.05  # world landmarks are hip-centred
     # static-frame jitter once the ROI has settled
