@@ -214,7 +214,9 @@ def test_known_camera_height_gives_metres_and_same_rays():
     humanoid = run_estimator(frames)
     metric = run_estimator(frames, camera_height_m=h * 1.1)  # the person is 10 % taller than the humanoid
     assert metric.units == "metre" and metric.T_c2w[2, 3] == pytest.approx(h * 1.1)
-    assert metric.person_scale == pytest.approx(1.1 * humanoid.camera_height / h * 1.0 / (humanoid.camera_height / h), rel=0.06)
+    # person scale = metric size / humanoid size: camera height in metres over that in humanoid units
+    assert metric.person_scale == pytest.approx(1.1 * h / humanoid.camera_height, rel=1e-9)
+    assert metric.person_scale == pytest.approx(1.1, rel=0.05)
     np.testing.assert_allclose(metric.T_hat_c2w, humanoid.T_hat_c2w, atol=1e-9)
 
 
