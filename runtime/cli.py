@@ -14,6 +14,7 @@ import sys
 
 COMMAND_MODULES: list[str] = [
     "physhmr.sim.cli",
+    "physhmr.runtime.calibrate",
 ]
 
 
