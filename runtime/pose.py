@@ -233,16 +233,7 @@ class PoseEstimator:
         world[:, :2] = world[:, :2] @ rotation2(roi.angle).T
         sig = lambda v: 1.0 / (1.0 + np.exp(-v))  # noqa: E731
         return {"px": px, "z": raw[:, 2] / LANDMARK_INPUT * roi.size, "visibility": sig(raw[:, 3]),
-                "presence": sig(raw[:, 4]), "world": world, "score": score,
-                "segmentation": out["Identity_2"][0, :, :, 0], "crop_to_image": a}
-
-    def person_mask(self, image_bgr: np.ndarray, roi: Roi) -> np.ndarray:
-        """Person segmentation probability (H, W) float32 from the landmark model on ``roi``."""
-        lm = self.landmarks(image_bgr, roi)
-        h, w = image_bgr.shape[:2]
-        prob = (0.5 * (1.0 + np.tanh(0.5 * lm["segmentation"]))).astype(np.float32)  # sigmoid, no overflow
-        return cv2.warpAffine(prob, lm["crop_to_image"], (w, h), flags=cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+                "presence": sig(raw[:, 4]), "world": world, "score": score}
 
     # ----- frame ------------------------------------------------------------------------------
     def process(self, image_bgr: np.ndarray, timestamp: float | None = None) -> PoseResult:

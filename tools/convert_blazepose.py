@@ -45,6 +45,10 @@ MODELS = {
     "pose_detection": "mediapipe/modules/pose_detection/pose_detection.tflite",
     "pose_landmark_full": "mediapipe/modules/pose_landmark/pose_landmark_full.tflite",
 }
+# Outputs removed from the ONNX graphs (with the nodes only they need). The landmark model's
+# segmentation head (Identity_2, 256 x 256 mask) costs about half of its run time and the runtime
+# does not use it.
+DROP_OUTPUTS = {"pose_landmark_full": ("Identity_2",)}
 
 
 @dataclass
@@ -207,6 +211,22 @@ def check_folded_against_interpreter(tflite_bytes: bytes, folded: dict[str, np.n
     return worst
 
 
+def drop_outputs(onnx_path: Path, names: tuple[str, ...]) -> None:
+    """Rewrite the ONNX file without the given graph outputs (dead nodes pruned)."""
+    import onnx
+    from onnx.utils import Extractor
+
+    model = onnx.load(str(onnx_path))
+    outputs = [o.name for o in model.graph.output]
+    missing = [n for n in names if n not in outputs]
+    if missing:
+        raise RuntimeError(f"{onnx_path}: outputs {missing} not in {outputs}")
+    inputs = [i.name for i in model.graph.input]
+    sub = Extractor(model).extract_model(inputs, [o for o in outputs if o not in names])
+    onnx.checker.check_model(sub)
+    onnx.save(sub, str(onnx_path))
+
+
 def compare_onnx_tflite(tflite_bytes: bytes, onnx_path: Path, seed: int = 0) -> float:
     import onnxruntime as ort
     import tensorflow as tf
@@ -221,6 +241,8 @@ def compare_onnx_tflite(tflite_bytes: bytes, onnx_path: Path, seed: int = 0) -> 
     outs = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {sess.get_inputs()[0].name: x})))
     worst = 0.0
     for d in interp.get_output_details():
+        if d["name"] not in outs:
+            continue  # dropped on purpose (DROP_OUTPUTS)
         ref = interp.get_tensor(d["index"])
         got = outs[d["name"]]
         worst = max(worst, float(np.max(np.abs(ref - got)) / max(1.0, float(np.max(np.abs(ref))))))
@@ -250,6 +272,9 @@ def convert(cfg: ConvertConfig) -> None:
                 tfl.write_bytes(rewritten)
                 onnx_path = cfg.out / f"{stem}.onnx"
                 tf2onnx.convert.from_tflite(str(tfl), opset=cfg.opset, output_path=str(onnx_path))
+            if stem in DROP_OUTPUTS:
+                drop_outputs(onnx_path, DROP_OUTPUTS[stem])
+                print(f"  removed outputs {', '.join(DROP_OUTPUTS[stem])} and the nodes only they need")
             rel = compare_onnx_tflite(original, onnx_path)
             print(f"  wrote {onnx_path} ({onnx_path.stat().st_size} bytes); max output diff vs tflite (relative to max(1, max abs output)) = {rel:.2e}")
             if rel > 1e-3:
