@@ -454,3 +454,54 @@ class StaticCameraEstimator:
                               from_imu, sway)
         return CameraPose(T_hat.copy(), T_hat, "humanoid", scale_w, height_w / scale_w, g, self.frames,
                           from_imu, sway)
+
+
+# ------------------------------------------------------------------------------ runtime glue
+
+
+@dataclass
+class CameraModel:
+    """What the runtime needs of the camera: intrinsics and the (scale-corrected) pose."""
+
+    intrinsics: Intrinsics
+    pose: CameraPose
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.intrinsics.K
+
+    @property
+    def T_hat_c2w(self) -> np.ndarray:
+        return self.pose.T_hat_c2w
+
+
+def estimate_static_camera(frames, pose_estimator, intrinsics: Intrinsics,
+                           config: StaticCameraConfig | None = None, max_frames: int = 300,
+                           say=print) -> CameraModel:
+    """Run the pose estimator on a source's first frames until the static estimate is ready.
+
+    ``frames``: an iterable of ``sources.Frame``; ``pose_estimator``: a ``pose.PoseEstimator``.
+    Prints (through ``say``) the stand-still prompt and then the estimate. Frames without a
+    person are skipped; raises RuntimeError naming the count if ``max_frames`` pass without enough.
+    """
+    est = StaticCameraEstimator(intrinsics.K, config)
+    say(STAND_STILL_PROMPT)
+    seen = 0
+    for f in frames:
+        seen += 1
+        r = pose_estimator.process(f.image, f.timestamp)
+        if r.found:
+            px = intrinsics.undistort_points(r.landmarks_px)
+            est.add(px, r.confidence, r.world, f.timestamp, f.imu_rotation)
+        if est.ready():
+            break
+        if seen >= max_frames:
+            break
+    if not est.ready():
+        raise RuntimeError(f"static camera estimate: a standing person was usable in {est.frames} of {seen} "
+                           f"frames; need {est.config.min_frames} over {est.config.duration_s:g} s")
+    pose = est.estimate()
+    say(pose.describe())
+    if pose.sway > 0.05:
+        say(f"warning: the person moved {100 * pose.sway:.0f} cm during the estimate; the floor may be off")
+    return CameraModel(intrinsics, pose)

@@ -237,3 +237,32 @@ def test_estimator_refuses_too_little_data():
         est.estimate()
     with pytest.raises(ValueError, match=r"expected keypoints \(33, 2\)"):
         est.add(np.zeros((17, 2)), np.zeros(33), np.zeros((33, 3)), 0.0)
+
+
+def test_static_camera_on_real_photo_of_standing_person(capsys):
+    """basketball1's standing player, as a still 'video': a plausible, printed estimate."""
+    import os
+    from pathlib import Path
+
+    import cv2
+
+    from physhmr.runtime.camera import STAND_STILL_PROMPT, estimate_static_camera
+    from physhmr.runtime.pose import PoseEstimator
+    from physhmr.runtime.sources import Frame
+
+    shared = Path(os.environ.get("PHYSHMR_SHARED", Path(__file__).resolve().parents[1] / ".." / "shared"))
+    path = shared / "video" / "basketball1.png"
+    if not path.is_file():
+        pytest.skip(f"shared test image {path} absent (set PHYSHMR_SHARED)")
+    img = cv2.imread(str(path))
+    intr = intrinsics_from_fov(img.shape[1], img.shape[0], 60.0)
+    frames = (Frame(img, k / 30, k) for k in range(200))
+    model = estimate_static_camera(frames, PoseEstimator(), intr)
+    out = capsys.readouterr().out
+    assert STAND_STILL_PROMPT in out and "camera: height" in out
+    pose = model.pose
+    print(pose.describe())
+    # an indoor shot from about chest height, roughly level, upright
+    assert 0.5 < pose.camera_height < 2.5
+    assert abs(pose.tilt_deg()) < 25 and abs(pose.roll_deg()) < 10
+    assert pose.frames >= 10 and pose.sway < 0.05
