@@ -345,7 +345,7 @@ def test_tracking_redetection_and_identity(estimator):
     print(f"\ntracking error px: moving {errs[1:36].mean():.2f} (max {errs[1:36].max():.2f}), "
           f"after cut {errs[37:48].mean():.2f}, with passer max {errs[48:].max():.2f}")
     assert detected[0] and not any(detected[1:36]), "tracking should not re-run the detector"
-    assert detected[36] or detected[37], "the cut must trigger re-detection"
+    assert detected[36], "the cut must trigger re-detection on the cut frame"
     # tracking error: mean over the frames (per frame: mean over the visible landmarks) <= 3 px; the
     # ground truth is the still-image result moved and scaled, so it includes the network's own
     # variation with scale, hence the looser per-frame bound
