@@ -15,6 +15,7 @@ import sys
 COMMAND_MODULES: list[str] = [
     "physhmr.sim.cli",
     "physhmr.runtime.calibrate",
+    "physhmr.runtime.pose",
 ]
 
 

@@ -288,3 +288,109 @@ class PoseEstimator:
         f32 = np.float32
         return PoseResult(True, px.astype(f32), z.astype(f32), vis.astype(f32), pres.astype(f32),
                           world.astype(f32), box.astype(f32), lm["score"], roi, detected, timings)
+
+
+# ------------------------------------------------------------------------------------ CLI
+
+SKELETON_EDGES = (
+    (11, 12), (11, 23), (12, 24), (23, 24), (11, 13), (13, 15), (12, 14), (14, 16), (23, 25), (25, 27),
+    (24, 26), (26, 28), (27, 29), (29, 31), (27, 31), (28, 30), (30, 32), (28, 32), (0, 7), (0, 8),
+)
+
+
+def draw_pose(image_bgr: np.ndarray, result: PoseResult, min_confidence: float = 0.5) -> np.ndarray:
+    """A copy of the frame with the skeleton (left blue-ish, right orange) and the ROI drawn."""
+    out = image_bgr.copy()
+    if not result.found:
+        cv2.putText(out, "no person", (10, 30), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (0, 0, 255), 2, cv2.LINE_AA)
+        return out
+    p = np.round(result.landmarks_px * 16).astype(np.int64)
+    ok = result.confidence >= min_confidence
+    for a, b in SKELETON_EDGES:
+        if ok[a] and ok[b]:
+            colour = (230, 120, 40) if "left" in LANDMARK_NAMES[b] else (40, 140, 250)
+            cv2.line(out, tuple(map(int, p[a])), tuple(map(int, p[b])), colour, 2, cv2.LINE_AA, shift=4)
+    for i in np.nonzero(ok)[0]:
+        cv2.circle(out, tuple(map(int, p[i])), 3 * 16, (255, 255, 255), -1, cv2.LINE_AA, shift=4)
+    if result.roi is not None:
+        cv2.polylines(out, [np.round(result.roi.corners()).astype(np.int32)], True, (0, 200, 0), 1, cv2.LINE_AA)
+    return out
+
+
+def _run_cli(args) -> int:
+    import json
+
+    from tqdm import tqdm
+
+    from physhmr.runtime.cli import CLIError
+    from physhmr.runtime.sources import ImageFolderSource, SourceError, VideoFileSource, WebcamSource
+
+    try:
+        if args.webcam is not None:
+            source = WebcamSource(args.webcam)
+        elif args.input is None:
+            raise CLIError("give a video file or image folder, or --webcam INDEX")
+        elif Path(args.input).is_dir():
+            source = ImageFolderSource(args.input)
+        else:
+            source = VideoFileSource(args.input, realtime=args.realtime)
+        estimator = PoseEstimator(PoseConfig(threads=args.threads, mirror=args.mirror))
+    except (SourceError, FileNotFoundError, ValueError) as exc:
+        raise CLIError(str(exc)) from exc
+    writer = None
+    jsonl = open(args.jsonl, "w") if args.jsonl else None
+    found = detections = n = 0
+    total_ms = []
+    try:
+        for frame in tqdm(source, desc="pose", unit="frame"):
+            r = estimator.process(frame.image, frame.timestamp)
+            n += 1
+            found += r.found
+            detections += r.detected
+            total_ms.append(r.timings_ms["total"])
+            if args.out:
+                vis = draw_pose(cv2.flip(frame.image, 1) if args.mirror else frame.image, r)
+                if writer is None:
+                    fourcc = "MJPG" if str(args.out).lower().endswith(".avi") else "mp4v"
+                    writer = cv2.VideoWriter(str(args.out), cv2.VideoWriter_fourcc(*fourcc), source.fps or 30.0,
+                                             (vis.shape[1], vis.shape[0]))
+                    if not writer.isOpened():
+                        raise CLIError(f"cannot write video {args.out}")
+                writer.write(vis)
+            if jsonl:
+                jsonl.write(json.dumps({"index": frame.index, "t": frame.timestamp, "found": r.found,
+                                        "px": np.round(r.landmarks_px.astype(float), 2).tolist(),
+                                        "conf": np.round(r.confidence.astype(float), 3).tolist(),
+                                        "world": np.round(r.world.astype(float), 4).tolist()}) + "\n")
+            if args.max_frames and n >= args.max_frames:
+                break
+    except SourceError as exc:
+        raise CLIError(str(exc)) from exc
+    finally:
+        source.close()
+        if writer is not None:
+            writer.release()
+        if jsonl:
+            jsonl.close()
+    if n == 0:
+        raise CLIError("the source delivered no frames")
+    print(f"{n} frames, person found in {found} ({100 * found / n:.0f} %), detector ran on {detections}; "
+          f"median {np.median(total_ms):.1f} ms/frame")
+    if source.end_reason:
+        print(source.end_reason)
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("pose", help="run BlazePose on a video, image folder or webcam",
+                              description="BlazePose on onnxruntime with single-person tracking; "
+                                          "optional overlay video and landmark JSON lines.")
+    p.add_argument("input", nargs="?", help="video file or folder of images")
+    p.add_argument("--webcam", type=int, help="camera index instead of a file")
+    p.add_argument("--mirror", action="store_true", help="selfie view: flip frames and swap left/right")
+    p.add_argument("--threads", type=int, default=2, help="onnxruntime threads per model")
+    p.add_argument("--out", type=Path, help="overlay video to write (.mp4 or .avi)")
+    p.add_argument("--jsonl", type=Path, help="landmarks per frame as JSON lines")
+    p.add_argument("--realtime", action="store_true", help="pace a video file at its frame rate")
+    p.add_argument("--max-frames", type=int, default=0, help="stop after N frames (0: all)")
+    p.set_defaults(func=_run_cli)

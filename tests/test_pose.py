@@ -356,3 +356,26 @@ def test_tracking_redetection_and_identity(estimator):
     assert errs[48:].max() < 25.0
     assert errs[-6:].mean() <= 3.0
     assert not any(detected[38:])
+
+
+def test_pose_cli_writes_overlay_and_landmarks(tmp_path, capsys):
+    import json
+
+    from physhmr.runtime.cli import main as cli_main
+
+    img = shared_image("basketball1.png")
+    video = tmp_path / "still.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30, (img.shape[1], img.shape[0]))
+    for _ in range(6):
+        w.write(img)
+    w.release()
+    out, jl = tmp_path / "overlay.avi", tmp_path / "lm.jsonl"
+    assert cli_main(["pose", str(video), "--out", str(out), "--jsonl", str(jl), "--threads", "1"]) == 0
+    assert "6 frames, person found in 6 (100 %), detector ran on 1" in capsys.readouterr().out
+    rows = [json.loads(line) for line in jl.read_text().splitlines()]
+    assert len(rows) == 6 and all(r["found"] for r in rows) and len(rows[0]["px"]) == 33
+    cap = cv2.VideoCapture(str(out))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 6
+    cap.release()
+    assert cli_main(["pose", str(tmp_path / "absent.mp4")]) == 2
+    assert "video file not found" in capsys.readouterr().err
