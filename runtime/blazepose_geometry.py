@@ -72,8 +72,14 @@ class Detection:
     """A pose detection in image pixels (OpenCV pixel-centre convention)."""
 
     score: float
-    box: np.ndarray  # (4,) x0, y0, x1, y1
+    box: np.ndarray  # (4,) x0, y0, x1, y1 (the detector's box: around the face)
     keypoints: np.ndarray  # (4, 2)
+
+    def body_box(self) -> np.ndarray:
+        """(4,) x0 y0 x1 y1 around the full-body circle (hip centre, radius to keypoint 1)."""
+        r = float(np.linalg.norm(self.keypoints[1] - self.keypoints[0]))
+        c = self.keypoints[0]
+        return np.array([c[0] - r, c[1] - r, c[0] + r, c[1] + r], np.float32)
 
 
 def decode_detections(raw_boxes: np.ndarray, raw_scores: np.ndarray, anchors: np.ndarray,

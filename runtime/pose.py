@@ -92,7 +92,8 @@ class PoseConfig:
     mirror: bool = False
     """Flip each frame horizontally and swap left/right labels (webcam selfie view)."""
     identity_min_iou: float = 0.1
-    """On re-detection with a previous track, prefer detections overlapping its last box by this IoU."""
+    """On re-detection with a previous track, prefer the detection whose full-body box overlaps the
+    track's last landmark box most, if by at least this IoU."""
     track_memory_s: float = 1.0
     """How long a lost track's box is remembered for choosing the same person again."""
 
@@ -205,7 +206,7 @@ class PoseEstimator:
         if not dets:
             return None
         if self._last_box is not None and now - self._last_seen <= self.config.track_memory_s and len(dets) > 1:
-            ious = box_iou(self._last_box, np.stack([d.box for d in dets]))
+            ious = box_iou(self._last_box, np.stack([d.body_box() for d in dets]))
             best = int(np.argmax(ious))
             if ious[best] >= self.config.identity_min_iou:
                 return dets[best]

@@ -133,8 +133,10 @@ def test_mirror_permutation_swaps_sides():
 
 def test_identity_prefers_detection_continuing_the_track(estimator):
     estimator.reset()
-    a = Detection(0.95, np.array([0, 0, 50, 50], np.float32), np.zeros((4, 2), np.float32))
-    b = Detection(0.80, np.array([300, 300, 360, 360], np.float32), np.zeros((4, 2), np.float32))
+    # keypoint 0 = hip centre, keypoint 1 = full-body circle point (radius 30)
+    a = Detection(0.95, np.array([20, 0, 30, 10], np.float32), np.array([[25, 25], [25, -5], [0, 0], [0, 0]], np.float32))
+    b = Detection(0.80, np.array([325, 300, 335, 310], np.float32), np.array([[330, 330], [330, 300], [0, 0], [0, 0]], np.float32))
+    np.testing.assert_allclose(b.body_box(), [300, 300, 360, 360])
     assert estimator._choose([a, b], now=0.0) is a  # no track: best score
     estimator._last_box, estimator._last_seen = np.array([290, 310, 350, 370], np.float32), 0.0
     assert estimator._choose([a, b], now=0.5) is b  # continuing the track wins over the score
@@ -379,3 +381,27 @@ def test_pose_cli_writes_overlay_and_landmarks(tmp_path, capsys):
     cap.release()
     assert cli_main(["pose", str(tmp_path / "absent.mp4")]) == 2
     assert "video file not found" in capsys.readouterr().err
+
+
+def test_redetection_returns_to_the_same_person(estimator):
+    """Lost for a frame, then two people: the one the track had wins over a higher-scoring one."""
+    crop = cv2.resize(shared_image("basketball1.png")[:, :250], None, fx=0.9, fy=0.9)
+    h, w = crop.shape[:2]
+    alone = np.full((480, 640, 3), 110, np.uint8)
+    alone[480 - h:, :w] = crop
+    both = alone.copy()
+    both[480 - h:, w + 140: 2 * w + 140] = crop
+    dets = estimator.detect(both)
+    assert len(dets) == 2 and dets[0].keypoints[0, 0] > w, "setup: the right-hand copy must score higher"
+    fresh = PoseEstimator(PoseConfig(), models=(estimator.detector, estimator.landmarker))
+    assert fresh.process(both, 0.0).landmarks_px[:, 0].mean() > w  # no memory: best score, the right one
+    estimator.reset()
+    for k in range(3):
+        assert estimator.process(alone, k / 30).found
+    assert not estimator.process(np.full_like(alone, 110), 3 / 30).found  # lost
+    r = estimator.process(both, 4 / 30)
+    assert r.found and r.detected
+    assert r.landmarks_px[:, 0].mean() < w, "re-detection switched to the other person"
+    # after the memory expires the best-scoring person is taken again
+    estimator.process(np.full_like(alone, 110), 5 / 30)
+    assert estimator.process(both, 5 / 30 + 2.0).landmarks_px[:, 0].mean() > w
