@@ -96,6 +96,14 @@ class PoseConfig:
     track's last landmark box most, if by at least this IoU."""
     track_memory_s: float = 1.0
     """How long a lost track's box is remembered for choosing the same person again."""
+    smoothing: bool = False
+    """One-euro filter on landmarks_px and world (off: raw positions, no lag)."""
+    smoothing_min_cutoff_hz: float = 1.5
+    """One-euro minimum cutoff frequency (lower: steadier when still, more lag)."""
+    smoothing_beta: float = 0.05
+    """One-euro speed coefficient for pixels, 1/px (higher: less lag when moving)."""
+    smoothing_beta_world: float = 15.0
+    """One-euro speed coefficient for world landmarks, 1/m."""
 
 
 @dataclass
@@ -149,6 +157,45 @@ class OnnxModel:
         return dict(zip(self.output_names, self.session.run(None, {self.input_name: x})))
 
 
+class OneEuroFilter:
+    """The one-euro filter (Casiez et al., CHI 2012) on arrays, elementwise, with explicit timestamps.
+
+    Low-pass with a cutoff that rises with the signal's speed: fc = min_cutoff + beta |dx/dt|.
+    ``beta`` is in 1/(signal unit), so it is set separately for pixels and metres.
+    """
+
+    def __init__(self, min_cutoff_hz: float, beta: float, d_cutoff_hz: float = 1.0):
+        if min_cutoff_hz <= 0 or d_cutoff_hz <= 0 or beta < 0:
+            raise ValueError(f"one-euro filter: cutoffs must be > 0 and beta >= 0, got {min_cutoff_hz}, "
+                             f"{d_cutoff_hz}, {beta}")
+        self.min_cutoff, self.beta, self.d_cutoff = min_cutoff_hz, beta, d_cutoff_hz
+        self.reset()
+
+    def reset(self) -> None:
+        self._x = self._dx = None
+        self._t = 0.0
+
+    @staticmethod
+    def _alpha(cutoff, dt):
+        tau = 1.0 / (2 * math.pi * cutoff)
+        return 1.0 / (1.0 + tau / dt)
+
+    def __call__(self, x: np.ndarray, t: float) -> np.ndarray:
+        x = np.asarray(x, np.float64)
+        if self._x is None or self._x.shape != x.shape or t <= self._t:
+            self._x, self._dx, self._t = x.copy(), np.zeros_like(x), t
+            return x.copy()
+        dt = t - self._t
+        dx = (x - self._x) / dt
+        a_d = self._alpha(self.d_cutoff, dt)
+        self._dx = self._dx + a_d * (dx - self._dx)
+        cutoff = self.min_cutoff + self.beta * np.abs(self._dx)
+        a = self._alpha(cutoff, dt)
+        self._x = self._x + a * (x - self._x)
+        self._t = t
+        return self._x.copy()
+
+
 def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
@@ -165,6 +212,9 @@ class PoseEstimator:
                       OnnxModel(d / LANDMARK_FILE, self.config.threads))
         self.detector, self.landmarker = models
         self.anchors = ssd_anchors()
+        c = self.config
+        self._smooth_px = OneEuroFilter(c.smoothing_min_cutoff_hz, c.smoothing_beta)
+        self._smooth_world = OneEuroFilter(c.smoothing_min_cutoff_hz, c.smoothing_beta_world)
         self._det_buf = np.empty((1, DETECTOR_INPUT, DETECTOR_INPUT, 3), np.float32)
         self._lm_buf = np.empty((1, LANDMARK_INPUT, LANDMARK_INPUT, 3), np.float32)
         self.reset()
@@ -175,6 +225,8 @@ class PoseEstimator:
         self._last_box: np.ndarray | None = None
         self._last_seen: float = -math.inf
         self._frame_shape: tuple[int, int] | None = None
+        self._smooth_px.reset()
+        self._smooth_world.reset()
 
     # ----- detection ------------------------------------------------------------------------
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
@@ -274,6 +326,8 @@ class PoseEstimator:
             if detected:
                 break
         if lm is None:
+            self._smooth_px.reset()
+            self._smooth_world.reset()
             timings["total"] = _ms(t_start)
             return PoseResult.empty(timings, detected)
         roi = self._roi
@@ -282,6 +336,9 @@ class PoseEstimator:
         px, z, vis, pres, world = lm["px"][:n], lm["z"][:n], lm["visibility"][:n], lm["presence"][:n], lm["world"]
         box = np.concatenate([px.min(0), px.max(0)])
         self._last_box, self._last_seen = box, now
+        if self.config.smoothing:
+            px = self._smooth_px(px, now)
+            world = self._smooth_world(world, now)
         if self.config.mirror:
             p = MIRROR_PERMUTATION
             px, z, vis, pres, world = px[p], z[p], vis[p], pres[p], world[p]

@@ -22,6 +22,7 @@ from physhmr.runtime.blazepose_geometry import (
 from physhmr.runtime.pose import (
     LANDMARK_INDEX,
     MIRROR_PERMUTATION,
+    OneEuroFilter,
     PoseConfig,
     PoseEstimator,
 )
@@ -122,6 +123,20 @@ def test_heatmap_refinement_moves_to_peak_and_respects_confidence():
     np.testing.assert_allclose(out[1], xy[1])
 
 
+def test_one_euro_filter_steadies_noise_and_follows_steps():
+    rng = np.random.default_rng(0)
+    f = OneEuroFilter(min_cutoff_hz=1.5, beta=0.05)
+    noisy = [100.0 + rng.normal(0, 1.0, 4) for _ in range(60)]
+    out = np.array([f(x, k / 30) for k, x in enumerate(noisy)])
+    assert out[20:].std(0).mean() < 0.5 * np.array(noisy)[20:].std(0).mean()
+    # a 50-unit step is followed (speed raises the cutoff): within 1 unit after 10 frames
+    out2 = [f(np.full(4, 150.0), (60 + k) / 30) for k in range(10)]
+    assert np.abs(out2[-1] - 150.0).max() < 1.0
+    assert np.abs(out2[0] - 150.0).min() > 5.0  # but not instantly
+    with pytest.raises(ValueError, match="cutoffs must be > 0"):
+        OneEuroFilter(0.0, 0.1)
+
+
 def test_mirror_permutation_swaps_sides():
     p = MIRROR_PERMUTATION
     np.testing.assert_array_equal(p[p], np.arange(33))
@@ -183,6 +198,20 @@ def test_person_on_shared_photos(estimator, name):
     jitter = float(np.linalg.norm(pts - pts.mean(0), axis=-1).mean())
     print(f"\n{name}: static-frame jitter {jitter:.3f} px (mean over 12 body landmarks, frames 4-9)")
     assert jitter < 2.0
+
+
+def test_smoothing_reduces_static_jitter(estimator):
+    img = shared_image("messi5.jpg")
+    _, raw = converge(estimator, img, frames=12)
+    smooth = PoseEstimator(PoseConfig(smoothing=True), models=(estimator.detector, estimator.landmarker))
+    _, sm = converge(smooth, img, frames=12)
+
+    def jitter(rs):
+        pts = np.stack([x.landmarks_px[BODY] for x in rs[6:]])
+        return float(np.linalg.norm(pts - pts.mean(0), axis=-1).mean())
+
+    print(f"\nmessi5 static jitter: raw {jitter(raw):.3f} px, one-euro {jitter(sm):.3f} px")
+    assert jitter(sm) < jitter(raw)
 
 
 def test_mirror_flips_coordinates_and_labels(estimator):
