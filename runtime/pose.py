@@ -392,7 +392,7 @@ def _run_cli(args) -> int:
             source = ImageFolderSource(args.input)
         else:
             source = VideoFileSource(args.input, realtime=args.realtime)
-        estimator = PoseEstimator(PoseConfig(threads=args.threads, mirror=args.mirror))
+        estimator = PoseEstimator(PoseConfig(threads=args.threads, mirror=args.mirror, smoothing=args.smooth))
     except (SourceError, FileNotFoundError, ValueError) as exc:
         raise CLIError(str(exc)) from exc
     writer = None
@@ -446,6 +446,7 @@ def register(subparsers) -> None:
     p.add_argument("input", nargs="?", help="video file or folder of images")
     p.add_argument("--webcam", type=int, help="camera index instead of a file")
     p.add_argument("--mirror", action="store_true", help="selfie view: flip frames and swap left/right")
+    p.add_argument("--smooth", action="store_true", help="one-euro smoothing of the landmarks")
     p.add_argument("--threads", type=int, default=2, help="onnxruntime threads per model")
     p.add_argument("--out", type=Path, help="overlay video to write (.mp4 or .avi)")
     p.add_argument("--jsonl", type=Path, help="landmarks per frame as JSON lines")
