@@ -126,3 +126,10 @@ def project_points(points_world: Array, K: Array, T_c2w: Array) -> tuple[Array, 
     z = cam[..., 2]
     uvw = cam @ _mT(K)
     return xp.stack([uvw[..., 0] / uvw[..., 2], uvw[..., 1] / uvw[..., 2]], -1), z
+
+
+def split_ray_obs(obs: Array) -> tuple[Array, Array]:
+    """(..., J, 4) from :func:`ray_displacements` → the student's "rays" (..., 3 J, site-major xyz)
+    and "ray_conf" (..., J) fields (sim.obs_spec order)."""
+    rays = obs[..., :3]
+    return rays.reshape(tuple(rays.shape[:-2]) + (rays.shape[-2] * 3,)), obs[..., 3]

@@ -124,3 +124,19 @@ def test_mixed_array_kinds_are_refused():
     px, _ = project_points(sites, K, T)
     with pytest.raises(TypeError, match="mix of torch"):
         ray_displacements(torch.as_tensor(px), conf, K, T, sites, quat)
+
+
+def test_split_matches_obs_spec_fields():
+    from physhmr.sim import obs_spec, skeleton
+    from physhmr.sim.rays import split_ray_obs
+
+    rng = np.random.default_rng(8)
+    nr = len(skeleton.RAY_SITE_NAMES)
+    K, T, sites, quat, conf = scene(rng, batch=3, joints=nr)
+    px, _ = project_points(sites + 0.02, K, T)
+    obs = ray_displacements(px, conf, K, T, sites, quat)
+    rays, rc = split_ray_obs(obs)
+    sizes = {f.name: f.size for f in obs_spec.STUDENT.fields}
+    assert rays.shape == (3, sizes["rays"]) and rc.shape == (3, sizes["ray_conf"])
+    np.testing.assert_array_equal(rays[:, 3:6], obs[:, 1, :3])  # site-major
+    np.testing.assert_array_equal(rc, conf)
