@@ -189,3 +189,15 @@ def test_synthetic_source_bad_input():
         SyntheticSource(pos, ["a", "b"], cam)
     with pytest.raises(ValueError, match="3x3"):
         VirtualCamera(np.eye(4), np.eye(4), (10, 10))
+
+
+def test_perception_modules_do_not_import_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys; import physhmr.runtime.pose, physhmr.runtime.camera, physhmr.runtime.sources, "
+            "physhmr.runtime.calibrate, physhmr.sim.rays; "
+            "print(sorted(m for m in ('torch', 'tensorflow', 'ai_edge_litert', 'mediapipe') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
