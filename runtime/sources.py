@@ -157,9 +157,8 @@ class VideoFileSource(Source):
             raise SourceError(f"{self.path}: cannot be opened as a video (corrupt or unsupported format)")
         self.frame_count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self.source_fps = float(self._cap.get(cv2.CAP_PROP_FPS))
-        if self.frame_count == 0:
-            self.close()
-            raise SourceError(f"{self.path}: video has no frames")
+        # frame_count is the container's claim: 0 for an empty file, but unknown (<= 0) for some
+        # streamable formats, so emptiness is decided by the first read
         if not (self.source_fps > 0 and np.isfinite(self.source_fps)):
             self.close()
             raise SourceError(f"{self.path}: container frame rate {self.source_fps} is not usable")
@@ -180,7 +179,8 @@ class VideoFileSource(Source):
                 ok, img = self._cap.read()
                 if not ok:
                     if i == 0:
-                        raise SourceError(f"{self.path}: no frame could be decoded (zero-length or corrupt video)")
+                        raise SourceError(f"{self.path}: no frame could be decoded (zero-length or corrupt video; "
+                                          f"container claims {self.frame_count} frames)")
                     if self.frame_count > 0 and i < self.frame_count:
                         raise SourceError(f"{self.path}: frame {i} of {self.frame_count} cannot be decoded "
                                           "(corrupt or truncated video)")

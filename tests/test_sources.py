@@ -93,7 +93,7 @@ def test_bad_video_inputs_are_named(tmp_path):
         VideoFileSource(junk)
     empty = tmp_path / "empty.avi"
     cv2.VideoWriter(str(empty), cv2.VideoWriter_fourcc(*"MJPG"), 30, (64, 48)).release()
-    with pytest.raises(SourceError, match="empty.avi"):
+    with pytest.raises(SourceError, match=r"empty.avi: no frame could be decoded \(zero-length"):
         list(VideoFileSource(empty))
     # corrupt the middle of an MJPG file: the decoder stops early -> named error, not a short clip
     good = write_video(tmp_path / "good.avi", 20)
