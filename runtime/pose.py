@@ -307,7 +307,7 @@ class PoseEstimator:
         timings = {"detector": 0.0, "landmark": 0.0}
         detected = False
         lm = None
-        for attempt in range(2):
+        for _ in range(2):  # track, and re-detect once on this frame if the track is lost
             if self._roi is None:
                 t0 = time.perf_counter()
                 det = self._choose(self.detect(image_bgr), now)
@@ -337,6 +337,9 @@ class PoseEstimator:
         box = np.concatenate([px.min(0), px.max(0)])
         self._last_box, self._last_seen = box, now
         if self.config.smoothing:
+            if detected:  # a new track: do not blend it with the old one
+                self._smooth_px.reset()
+                self._smooth_world.reset()
             px = self._smooth_px(px, now)
             world = self._smooth_world(world, now)
         if self.config.mirror:
