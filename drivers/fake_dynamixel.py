@@ -36,7 +36,7 @@ REG = dxt.REG
 class GoalSample:
     t: float
     goal: int  # ticks as received
-    position: float  # servo position (ticks) at that moment
+    position: float  # the servo's present position (ticks) at that moment
 
 
 @dataclass
@@ -44,7 +44,7 @@ class FakeServo:
     id: int
     model: dxt.Model
     table: bytearray
-    position: float  # ticks
+    position: float  # actual ticks (Present Position = this + Homing Offset)
     velocity: float = 0.0  # ticks/s
     tau_s: float = 0.015
     last_comm: float = 0.0
@@ -149,7 +149,7 @@ class FakeDynamixelBus:
     def positions(self) -> dict[int, float]:
         with self._lock:
             self._update(time.monotonic())
-            return {sid: s.position for sid, s in self.servos.items()}
+            return {sid: s.position + s.reg("homing_offset") for sid, s in self.servos.items()}
 
     # --- the servo loop ---------------------------------------------------------------------
     def _run(self) -> None:
@@ -203,17 +203,19 @@ class FakeDynamixelBus:
                 if wd > 0 and s.watchdog_tripped_at is None and now - s.last_comm > wd * dxt.BUS_WATCHDOG_UNIT_MS / 1e3:
                     s.watchdog_tripped_at = now
                     s.set_reg("bus_watchdog", -1)
-                    s.set_reg("goal_position", int(round(s.position)))
+                    s.set_reg("goal_position", int(round(s.position + s.reg("homing_offset"))))
             old = s.position
+            homing = s.reg("homing_offset")
             if s.torque and s.reg("hardware_error_status") == 0 and s.watchdog_tripped_at is None:
                 goal = min(max(s.reg("goal_position"), s.reg("min_position_limit")), s.reg("max_position_limit"))
+                goal -= homing  # Present Position = actual + Homing Offset
                 step = (goal - s.position) * (1.0 - math.exp(-dt / s.tau_s))
                 vmax = s.model.max_velocity * dxt.TICKS_PER_REV / (2 * math.pi)
                 s.position += max(-vmax * dt, min(vmax * dt, step))
             s.velocity = (s.position - old) / dt
-            s.set_reg("present_position", int(round(s.position)))
+            s.set_reg("present_position", int(round(s.position + homing)))
             s.set_reg("present_velocity", int(round(s.velocity * 60.0 / dxt.TICKS_PER_REV / dxt.VELOCITY_UNIT_RPM)))
-            err = s.reg("goal_position") - s.position if s.torque else 0.0
+            err = s.reg("goal_position") - homing - s.position if s.torque else 0.0
             s.set_reg("present_current", int(max(-1000, min(1000, 2.0 * err))))
             s.set_reg("moving", int(abs(s.velocity) > 20))
 
@@ -337,5 +339,5 @@ class FakeDynamixelBus:
                 s.watchdog_tripped_at = None
         s.table[addr:addr + len(data)] = data
         if "goal_position" in values:
-            s.goal_log.append(GoalSample(now, values["goal_position"], s.position))
+            s.goal_log.append(GoalSample(now, values["goal_position"], s.position + s.reg("homing_offset")))
         return 0
