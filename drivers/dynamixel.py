@@ -50,6 +50,22 @@ class MonotonicPortHandler(sdk.PortHandler):
         return self.ser.read(length)
 
 
+class StuffingPacketHandler(sdk.Protocol2PacketHandler):
+    """Protocol 2.0 handler whose byte stuffing reaches the wire.
+
+    ``Protocol2PacketHandler.addStuffing`` builds a longer list when stuffing is needed but
+    rebinds it locally, and ``txPacket`` ignores the return value, so the stock SDK sends a
+    payload containing ``FF FF FD`` unstuffed (a servo would take it for a new header).  Here
+    the stuffed bytes replace the packet in place; ``tests/test_dynamixel_protocol.py`` checks
+    the bytes on the wire.
+    """
+
+    def addStuffing(self, packet):  # noqa: N802 (SDK naming)
+        stuffed = super().addStuffing(list(packet))
+        packet[:] = stuffed
+        return packet
+
+
 def _result_text(ph, result: int, error: int = 0) -> str:
     if result != sdk.COMM_SUCCESS:
         return ph.getTxRxResult(result)
@@ -65,7 +81,7 @@ class DynamixelDriver(Driver):
         self.tries = tries
         self.ids = [j.id for j in self.joints]
         self.port: MonotonicPortHandler | None = None
-        self.ph = sdk.PacketHandler(2.0)
+        self.ph = StuffingPacketHandler()
         self.fb = Feedback.empty(self.n)
         self.stats = {"rx_timeouts": 0, "rx_corrupt": 0, "reads": 0, "writes": 0}
         self._write_goal: sdk.GroupSyncWrite | None = None
@@ -316,4 +332,4 @@ def cycle_budget(rig: RigConfig, baud: int | None = None, return_delay_us: float
     return rig.dynamixel_cycle_s(baud, return_delay_us)
 
 
-__all__ = ["DynamixelDriver", "MonotonicPortHandler", "cycle_budget"]
+__all__ = ["DynamixelDriver", "MonotonicPortHandler", "StuffingPacketHandler", "cycle_budget"]

@@ -25,6 +25,7 @@ import select
 import threading
 import time
 import tty
+from collections import deque
 from dataclasses import dataclass, field
 
 from . import dynamixel_tables as dxt
@@ -96,6 +97,7 @@ class FakeDynamixelBus:
             s.last_comm = time.monotonic()
             self.servos[sid] = s
         self.stats = {"packets": 0, "crc_errors_in": 0, "replies": 0}
+        self.raw_in: deque[bytes] = deque(maxlen=2000)  # every instruction packet as received
         self._master, self._slave = os.openpty()
         tty.setraw(self._slave)
         tty.setraw(self._master)
@@ -240,6 +242,7 @@ class FakeDynamixelBus:
 
     def _handle(self, pkt: bytes) -> None:
         self.stats["packets"] += 1
+        self.raw_in.append(pkt)
         self._wire(len(pkt))  # the instruction's own time on the wire
         dxl_id = pkt[4]
         crc = pkt[-2] | (pkt[-1] << 8)
