@@ -4,7 +4,8 @@ Each motor answers the same frames a Damiao / mini-cheetah motor does (enter/exi
 set zero, MIT command -> feedback on its master id), simulates a rigid joint (inertia ``J``,
 viscous friction ``b``) driven by ``tau = kp (p_des - p) + kd (v_des - v) + t_ff`` clipped to the
 model's torque range, and disables itself when no command arrives within its CAN timeout
-(state 0xD "communication lost"; enter-motor-mode re-enables it).
+(state 0xD "communication lost"; enter-motor-mode re-enables it).  Other fault states (set
+``motor.state`` to 0x8..0xE) persist: the motor refuses to enable and keeps reporting them.
 
 Faults (:meth:`FakeMitBus.inject`): ``"silence"`` (one motor is gone: no replies, no actions),
 ``"bad_frames"`` (one motor's replies are followed by malformed frames), ``"bus_off"`` (the
@@ -167,17 +168,19 @@ class FakeMitBus:
                 if m is None or "silence" in m.faults or len(msg.data) != 8:
                     continue
                 data = bytes(msg.data)
-                if data == ENTER_MOTOR_MODE:
+                fault = m.state not in (STATE_DISABLED, STATE_ENABLED, STATE_TIMEOUT)  # persists until power-cycle
+                if data == ENTER_MOTOR_MODE and not fault:
                     m.state = STATE_ENABLED
                     m.timed_out_at = None
                     m.target = (m.position, 0.0, 0.0, 0.0, 0.0)
                     m.last_cmd = now
                 elif data == EXIT_MOTOR_MODE:
-                    m.state = STATE_DISABLED
+                    if not fault:
+                        m.state = STATE_DISABLED
                 elif data == SET_ZERO:
                     if m.state != STATE_ENABLED:
                         m.position = 0.0
-                else:
+                elif data not in (ENTER_MOTOR_MODE, SET_ZERO):
                     if m.state == STATE_ENABLED:
                         m.target = unpack_command(m.model, data)
                         m.last_cmd = now
