@@ -18,6 +18,7 @@ COMMAND_MODULES: list[str] = [
     "physhmr.runtime.motion_cli",
     "physhmr.runtime.calibrate",
     "physhmr.runtime.pose",
+    "physhmr.drivers.cli",
 ]
 
 
