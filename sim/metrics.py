@@ -138,3 +138,71 @@ def penetration(pred_feet: np.ndarray, floor: float = 0.0) -> float:
 def clip_success(pred, gt, threshold_m: float = 0.5) -> bool:
     """Imitation success (PHC): the mean body error never exceeds ``threshold_m`` on any frame."""
     return bool(per_frame_global_error(pred, gt).max() <= threshold_m * 1000.0)
+
+
+# --- success rates (DESIGN.md "SR") -----------------------------------------------------------
+
+def success_pa(pred, gt, threshold_mm: float = 100.0) -> bool:
+    """PHC+'s clip success: the clip's mean PA-MPJPE is below ``threshold_mm``."""
+    return bool(pa_mpjpe(pred, gt) < threshold_mm)
+
+
+def success_pa_every_frame(pred, gt, threshold_mm: float = 50.0) -> bool:
+    """The paper's stricter success: PA-MPJPE below ``threshold_mm`` on every frame of the clip."""
+    return bool(per_frame_pa_mpjpe(pred, gt).max() < threshold_mm)
+
+
+# --- all of Table 1 for one clip ----------------------------------------------------------------
+
+FOOT_JOINTS = (3, 4, 7, 8)  # L_Ankle, L_Toe, R_Ankle, R_Toe in sim.skeleton.BODY_NAMES order
+METRIC_NAMES = ("pa_mpjpe", "wa_mpjpe", "mpjpe", "acc", "vel", "fs", "hv", "penetration")
+METRIC_UNITS = {"pa_mpjpe": "mm", "wa_mpjpe": "mm", "mpjpe": "mm", "acc": "m/s²", "vel": "mm/frame",
+                "fs": "mm/frame", "hv": "mm²", "penetration": "mm"}
+
+
+def clip_metrics(pred, gt, fps: float, floor: float = 0.0, feet: tuple = FOOT_JOINTS) -> dict:
+    """Every Table-1 metric of one clip (joints (T, 24, 3), metres, Z-up), plus both success flags.
+
+    FS uses the ground truth's contacts (ankle or toe < 5 cm above the floor, moving < 1 cm/frame) and
+    the prediction's horizontal foot motion on them; HV and penetration are the prediction's own.
+    """
+    pred, gt = _check(pred, gt)
+    fi = list(feet)
+    contact = contact_mask(gt[:, fi], floor)
+    return {
+        "pa_mpjpe": pa_mpjpe(pred, gt), "wa_mpjpe": wa_mpjpe(pred, gt), "mpjpe": mpjpe(pred, gt),
+        "acc": accel_error(pred, gt, fps), "vel": vel_error(pred, gt),
+        "fs": foot_sliding(pred[:, fi], contact), "hv": foot_height_variance(pred[:, fi]),
+        "penetration": penetration(pred[:, fi], floor),
+        "success_pa100": success_pa(pred, gt, 100.0), "success_pa50_all": success_pa_every_frame(pred, gt, 50.0),
+    }
+
+
+# --- without ground truth (real video, the runtime's live plausibility meter) -------------------
+
+def self_contact_mask(feet: np.ndarray, floor: float = 0.0, height: float = 0.05, speed: float = 0.01) -> np.ndarray:
+    """Contacts judged from the motion itself (no ground truth): the same rule as :func:`contact_mask`."""
+    return contact_mask(feet, floor, height, speed)
+
+
+def jitter(joints: np.ndarray, fps: float) -> float:
+    """Mean norm of the joints' third difference (jerk), m/s³ — the no-ground-truth smoothness measure."""
+    j = np.asarray(joints, np.float64)
+    if len(j) < 4:
+        return float("nan")
+    return float(np.linalg.norm(np.diff(j, 3, axis=0), axis=-1).mean() * fps ** 3)
+
+
+def plausibility(joints: np.ndarray, fps: float, floor: float = 0.0, feet: tuple = FOOT_JOINTS) -> dict:
+    """FS (on the motion's own contacts), HV, penetration and jitter of a window of joints (T, 24, 3)."""
+    j = np.asarray(joints, np.float64)
+    f = j[:, list(feet)]
+    return {"fs": foot_sliding(f, self_contact_mask(f, floor)), "hv": foot_height_variance(f),
+            "penetration": penetration(f, floor), "jitter": jitter(j, fps)}
+
+
+def reprojection_error(pred_px: np.ndarray, det_px: np.ndarray, det_conf: np.ndarray, min_conf: float = 0.5) -> float:
+    """Mean pixel distance between projected sites and detector keypoints (confident ones), px."""
+    d = np.linalg.norm(np.asarray(pred_px, float) - np.asarray(det_px, float), axis=-1)
+    m = (np.asarray(det_conf) >= min_conf) & np.isfinite(d)
+    return float(d[m].mean()) if m.any() else float("nan")

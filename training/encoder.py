@@ -1,0 +1,365 @@
+"""The causal encoder: a GRU over per-frame keypoint inputs, trained on synthetic streams, exported to ONNX.
+
+Inputs are ``runtime.encoder.encoder_input`` rows (one implementation for training and runtime).
+Outputs per frame: the feature F_t (128, ``sim.obs_spec.FEATURE_DIM``; tanh of a linear map of the GRU
+state, and what the heads read), the root orientation at t + 1 and at t in the camera frame (6-D), and
+the 23 local joint rotations (6-D, auxiliary).  Loss: mean squared error of the 6-D targets (the
+heads' outputs are Gram-Schmidt-projected at use, ``sim.rotations.sixd_to_mat``).
+
+Data: windows of the train split's clips (less a validation share, by name, never the test split),
+each through ``training.synthetic.make_stream`` with its own camera and noise; dropped frames are
+removed from the sequence (the next row carries the Δt), as the runtime never steps on a frame it
+did not get.  Training is resumable (``<out>/checkpoint.pt``), logs CSV, stops at a wall-clock budget.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from physhmr.runtime.encoder import ENCODER_INPUT_DIM, ENCODER_INPUT_VERSION, OUTPUT_NAMES
+from physhmr.sim import obs_spec
+from physhmr.sim import rotations as rot
+from physhmr.sim import skeleton as sk
+from physhmr.sim.motion import MotionLibrary
+
+from .noise_model import NoiseModel
+from .synthetic import CameraDistribution, Noise, make_stream
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+OUT_DIM = 6 + 6 + sk.NUM_JOINTS * 6
+IDENTITY_6D = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], np.float32)
+
+
+@dataclass
+class EncoderConfig:
+    """Encoder model and training options (``configs/encoder.toml``: ``[encoder]``)."""
+
+    library: str = "data/bandai_lib.npz"
+    """Motion library (npz), relative to the repo root or absolute."""
+    split_file: str = ""
+    """Test split list; "" = $PHYSHMR_SHARED/mocap/bandai-namco/test_split.txt."""
+    val_fraction: float = 0.1
+    """Share of the train split's clips (by name, deterministic) kept for validation (and Kin tuning)."""
+    out_dir: str = "runs/encoder"
+    hidden: int = 192
+    layers: int = 1
+    window: int = 90
+    """Frames per training window."""
+    train_windows: int = 2400
+    val_windows: int = 200
+    data_seed: int = 1
+    """Seed of the synthetic training data (cameras, noise). The benchmark uses a different seed."""
+    batch: int = 32
+    lr: float = 2e-3
+    lr_final: float = 2e-4
+    weight_decay: float = 1e-5
+    max_steps: int = 6000
+    max_minutes: float = 15.0
+    """Wall-clock budget of one run (it checkpoints and stops; --resume continues)."""
+    eval_every: int = 250
+    threads: int = 1
+    w_root: float = 1.0
+    w_root_next: float = 1.0
+    w_local: float = 1.0
+
+    @classmethod
+    def load(cls, path: str | Path | None, overrides: dict | None = None) -> "EncoderConfig":
+        table: dict = {}
+        if path is not None:
+            p = Path(path)
+            if not p.is_file():
+                raise FileNotFoundError(f"encoder config not found: {p}")
+            d = tomllib.loads(p.read_text())
+            if "encoder" not in d:
+                raise ValueError(f"{p}: missing [encoder] table")
+            table = dict(d["encoder"])
+        table.update((overrides or {}).get("encoder", {}))
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        bad = sorted(set(table) - set(known))
+        if bad:
+            raise ValueError(f"{path}: [encoder] has unknown keys {bad}")
+        cfg = cls()
+        for k, v in table.items():
+            cur = getattr(cfg, k)
+            if isinstance(cur, bool) or not isinstance(v, type(cur)) and not (isinstance(cur, float) and isinstance(v, int)):
+                raise ValueError(f"{path}: encoder.{k} must be {type(cur).__name__}, got {v!r}")
+            setattr(cfg, k, type(cur)(v))
+        return cfg
+
+
+class EncoderNet(nn.Module):
+    """Normalise -> Linear+SiLU -> GRU -> F_t = tanh(Linear) -> heads (root next, root, local)."""
+
+    def __init__(self, hidden: int = 192, layers: int = 1, in_dim: int = ENCODER_INPUT_DIM,
+                 feature: int = obs_spec.FEATURE_DIM):
+        super().__init__()
+        self.hidden, self.layers = hidden, layers
+        self.register_buffer("mu", torch.zeros(in_dim))
+        self.register_buffer("sd", torch.ones(in_dim))
+        self.inp = nn.Sequential(nn.Linear(in_dim, hidden), nn.SiLU())
+        self.gru = nn.GRU(hidden, hidden, layers, batch_first=True)
+        self.feat = nn.Sequential(nn.Linear(hidden, feature), nn.Tanh())
+        self.head = nn.Linear(feature, OUT_DIM)
+        with torch.no_grad():
+            self.head.weight.mul_(0.1)
+            self.head.bias.copy_(torch.from_numpy(np.tile(IDENTITY_6D, OUT_DIM // 6)))
+
+    def forward(self, x: torch.Tensor, h0: torch.Tensor):
+        z = self.inp((x - self.mu) / self.sd)
+        o, h = self.gru(z, h0)
+        f = self.feat(o)
+        y = self.head(f)
+        return f, y[..., 0:6], y[..., 6:12], y[..., 12:], h
+
+    def zero_state(self, batch: int) -> torch.Tensor:
+        return torch.zeros(self.layers, batch, self.hidden)
+
+
+# ----------------------------------------------------------------------------------- data
+
+
+def split_names(lib: MotionLibrary, split_file: Path, val_fraction: float) -> tuple[list[str], list[str], list[str]]:
+    """(train, val, test) clip names: test from the split file; val a hashed share of the rest."""
+    train, test = lib.split_names(split_file)
+    val = [n for n in train if int(hashlib.sha1(n.encode()).hexdigest(), 16) % 1000 < 1000 * val_fraction]
+    return [n for n in train if n not in set(val)], val, test
+
+
+def build_windows(lib: MotionLibrary, names: list[str], count: int, window: int, seed: int,
+                  noise: Noise | None = None, desc: str = "windows") -> dict[str, np.ndarray]:
+    """``count`` synthetic windows: x (N, W, 119), root (N, W, 6), root_next, local (N, W, 138)."""
+    from tqdm import tqdm
+
+    rng = np.random.default_rng(seed)
+    noise = noise or Noise(model=NoiseModel.load())
+    cams = CameraDistribution()
+    clips = [lib[n] for n in names]
+    frames = np.array([c.num_frames for c in clips], float)
+    p = frames / frames.sum()
+    X = np.zeros((count, window, ENCODER_INPUT_DIM), np.float32)
+    Y = np.zeros((count, window, OUT_DIM), np.float32)
+    extra = window // 8 + 4
+    for i in tqdm(range(count), desc=desc, unit="win", mininterval=2.0):
+        c = clips[rng.choice(len(clips), p=p)]
+        n = min(c.num_frames, window + extra)
+        s0 = int(rng.integers(0, c.num_frames - n + 1))
+        sub = c.slice(s0, s0 + n)
+        st = make_stream(sub, rng, cams, noise, estimate_camera_pose=False)
+        keep = np.nonzero(st.received)[0][:window]
+        x = st.encoder_inputs()[keep]
+        y = np.concatenate([st.root_rot_next_cam, st.root_rot_cam, st.local_rot], -1)[keep]
+        X[i, :len(keep)] = x
+        Y[i, :len(keep)] = y
+        if len(keep) < window:  # short clip: repeat the last frame (rare)
+            X[i, len(keep):] = x[-1]
+            Y[i, len(keep):] = y[-1]
+    return {"x": X, "y": Y}
+
+
+def _rot_err_deg(pred6: np.ndarray, true6: np.ndarray) -> np.ndarray:
+    Rp = rot.sixd_to_mat(pred6.astype(np.float64))
+    Rt = rot.sixd_to_mat(true6.astype(np.float64))
+    c = (np.einsum("...ij,...ij->...", Rp, Rt) - 1.0) / 2.0
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+# -------------------------------------------------------------------------------- trainer
+
+
+class EncoderTrainer:
+    """Owns data, model, optimiser, checkpoints and the log (resumable)."""
+
+    def __init__(self, cfg: EncoderConfig, resume: bool = False):
+        import os
+
+        torch.set_num_threads(cfg.threads)
+        self.cfg = cfg
+        self.out = _resolve(cfg.out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.ckpt_path = self.out / "checkpoint.pt"
+        self.log_path = self.out / "log.csv"
+        lib = MotionLibrary.load(_resolve(cfg.library))
+        split = Path(cfg.split_file) if cfg.split_file else \
+            Path(os.environ.get("PHYSHMR_SHARED", str(REPO_ROOT.parent / "shared"))) / "mocap/bandai-namco/test_split.txt"
+        if not split.is_file():
+            raise FileNotFoundError(f"test split file not found: {split} (set PHYSHMR_SHARED or encoder.split_file)")
+        self.train_names, self.val_names, self.test_names = split_names(lib, split, cfg.val_fraction)
+        data_path = self.out / f"data_seed{cfg.data_seed}_w{cfg.window}_n{cfg.train_windows}.npz"
+        if data_path.is_file():
+            z = np.load(data_path)
+            self.train = {"x": z["x"], "y": z["y"]}
+            self.val = {"x": z["vx"], "y": z["vy"]}
+        else:
+            self.train = build_windows(lib, self.train_names, cfg.train_windows, cfg.window, cfg.data_seed, desc="train")
+            self.val = build_windows(lib, self.val_names, cfg.val_windows, cfg.window, cfg.data_seed + 1000, desc="val")
+            np.savez(data_path, x=self.train["x"], y=self.train["y"], vx=self.val["x"], vy=self.val["y"])
+        self.model = EncoderNet(cfg.hidden, cfg.layers)
+        x = self.train["x"].reshape(-1, ENCODER_INPUT_DIM)
+        self.model.mu.copy_(torch.from_numpy(x.mean(0)))
+        self.model.sd.copy_(torch.from_numpy(np.maximum(x.std(0), 1e-3)))
+        self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.step = 0
+        self.best_val = math.inf
+        self.rng = np.random.default_rng(cfg.data_seed + 7)
+        if resume and self.ckpt_path.is_file():
+            ck = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+            self.model.load_state_dict(ck["model"])
+            self.opt.load_state_dict(ck["opt"])
+            self.step, self.best_val = ck["step"], ck.get("best_val", math.inf)
+            self.rng = np.random.default_rng(cfg.data_seed + 7 + self.step)
+
+    def _loss(self, x: torch.Tensor, y: torch.Tensor):
+        _, rn, r, lr, _ = self.model(x, self.model.zero_state(x.shape[0]))
+        c = self.cfg
+        l_next = ((rn - y[..., 0:6]) ** 2).mean()
+        l_root = ((r - y[..., 6:12]) ** 2).mean()
+        l_local = ((lr - y[..., 12:]) ** 2).mean()
+        return c.w_root_next * l_next + c.w_root * l_root + c.w_local * l_local, (l_next, l_root, l_local)
+
+    def evaluate(self) -> dict[str, float]:
+        self.model.eval()
+        with torch.no_grad():
+            x = torch.from_numpy(self.val["x"])
+            f, rn, r, lr, _ = self.model(x, self.model.zero_state(x.shape[0]))
+        self.model.train()
+        y = self.val["y"]
+        warm = 10  # skip the GRU's first frames
+        return {
+            "val/root_next_deg": float(_rot_err_deg(rn.numpy()[:, warm:], y[:, warm:, 0:6]).mean()),
+            "val/root_deg": float(_rot_err_deg(r.numpy()[:, warm:], y[:, warm:, 6:12]).mean()),
+            "val/local_deg": float(_rot_err_deg(lr.numpy()[:, warm:].reshape(-1, 6), y[:, warm:, 12:].reshape(-1, 6)).mean()),
+        }
+
+    def save(self) -> None:
+        tmp = self.ckpt_path.with_suffix(".tmp")
+        torch.save({"model": self.model.state_dict(), "opt": self.opt.state_dict(), "step": self.step,
+                    "best_val": self.best_val, "config": dataclasses.asdict(self.cfg),
+                    "val_names": self.val_names}, tmp)
+        tmp.replace(self.ckpt_path)
+
+    def train(self) -> dict[str, float]:
+        cfg = self.cfg
+        t0 = time.monotonic()
+        N = self.train["x"].shape[0]
+        new_log = not self.log_path.is_file()
+        row: dict[str, float] = {}
+        with open(self.log_path, "a", newline="") as fh:
+            w = None
+            while self.step < cfg.max_steps and (time.monotonic() - t0) < 60 * cfg.max_minutes:
+                frac = self.step / max(cfg.max_steps, 1)
+                lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * frac))
+                for g in self.opt.param_groups:
+                    g["lr"] = lr
+                idx = self.rng.integers(0, N, cfg.batch)
+                x = torch.from_numpy(self.train["x"][idx])
+                y = torch.from_numpy(self.train["y"][idx])
+                loss, parts = self._loss(x, y)
+                self.opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
+                self.opt.step()
+                self.step += 1
+                if self.step % cfg.eval_every == 0 or self.step == cfg.max_steps:
+                    row = {"step": self.step, "minutes": (time.monotonic() - t0) / 60, "lr": lr,
+                           "loss": float(loss), "loss/root_next": float(parts[0]), "loss/root": float(parts[1]),
+                           "loss/local": float(parts[2]), **self.evaluate()}
+                    self.best_val = min(self.best_val, row["val/root_deg"] + row["val/local_deg"])
+                    if w is None:
+                        w = csv.DictWriter(fh, fieldnames=list(row))
+                        if new_log:
+                            w.writeheader()
+                    w.writerow(row)
+                    fh.flush()
+                    print(json.dumps({k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+                    self.save()
+        self.save()
+        return row
+
+
+def _resolve(p: str | Path) -> Path:
+    p = Path(p)
+    return p if p.is_absolute() else REPO_ROOT / p
+
+
+# --------------------------------------------------------------------------------- export
+
+
+class _OnnxWrapper(nn.Module):
+    def __init__(self, net: EncoderNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x, h0):
+        return self.net(x, h0)
+
+
+def export_onnx(net: EncoderNet, path: str | Path, metadata: dict) -> Path:
+    import onnx
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    net = net.eval()
+    x = torch.zeros(1, 4, ENCODER_INPUT_DIM)
+    h0 = net.zero_state(1)
+    torch.onnx.export(_OnnxWrapper(net), (x, h0), str(path), input_names=["x", "h0"], output_names=list(OUTPUT_NAMES),
+                      dynamic_axes={"x": {0: "batch", 1: "time"}, "h0": {1: "batch"},
+                                    **{k: {0: "batch", 1: "time"} for k in OUTPUT_NAMES[:-1]}, "h": {1: "batch"}},
+                      opset_version=17, dynamo=False)
+    m = onnx.load(str(path))
+    meta = {"encoder_input_version": ENCODER_INPUT_VERSION, "input_dim": ENCODER_INPUT_DIM, "hidden": net.hidden,
+            "layers": net.layers, "feature_dim": obs_spec.FEATURE_DIM, **metadata}
+    for k, v in meta.items():
+        p = m.metadata_props.add()
+        p.key, p.value = k, str(v)
+    onnx.save(m, str(path))
+    return path
+
+
+LICENCE_NOTE = """# Licence of these weights
+
+`encoder.onnx` and `checkpoint.pt` were trained on synthetic keypoint streams rendered from the
+Bandai-Namco Research Motion dataset (retargeted to the humanoid), which is licensed CC BY-NC 4.0
+(https://creativecommons.org/licenses/by-nc/4.0/). The weights are a derivative: non-commercial use
+only, with attribution to Bandai Namco Research Inc. The code that produced them is Apache-2.0.
+"""
+
+
+def export_bundle(trainer_or_ckpt, out: str | Path, metrics: dict | None = None) -> Path:
+    """policies/encoder/: encoder.onnx + manifest.json + LICENSE.md + a small resumable checkpoint.pt."""
+    from physhmr.policies.bundle import write_manifest
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if isinstance(trainer_or_ckpt, EncoderTrainer):
+        tr = trainer_or_ckpt
+        net, step, cfg, val_names = tr.model, tr.step, tr.cfg, tr.val_names
+        opt_state = tr.opt.state_dict()
+    else:
+        ck = torch.load(trainer_or_ckpt, map_location="cpu", weights_only=False)
+        cfg = EncoderConfig(**ck["config"])
+        net = EncoderNet(cfg.hidden, cfg.layers)
+        net.load_state_dict(ck["model"])
+        step, val_names, opt_state = ck["step"], ck.get("val_names", []), ck.get("opt")
+    export_onnx(net, out / "encoder.onnx", {"steps": step, "data": "bandai-namco (CC BY-NC 4.0), synthetic streams"})
+    torch.save({"model": net.state_dict(), "opt": opt_state, "step": step, "config": dataclasses.asdict(cfg),
+                "val_names": val_names}, out / "checkpoint.pt")
+    (out / "LICENSE.md").write_text(LICENCE_NOTE)
+    write_manifest(out, "encoder", "absolute", {"encoder": "encoder.onnx"}, {"encoder": [f"encoder_input_v{ENCODER_INPUT_VERSION}"]},
+                   extra={"encoder": {"input_dim": ENCODER_INPUT_DIM, "hidden": net.hidden, "layers": net.layers,
+                                      "feature_dim": obs_spec.FEATURE_DIM, "outputs": list(OUTPUT_NAMES)},
+                          "training": {"steps": step, "config": dataclasses.asdict(cfg)},
+                          "data": {"name": "Bandai-Namco Research Motion dataset (retargeted)", "licence": "CC BY-NC 4.0"},
+                          "metrics": metrics or {}})
+    return out
