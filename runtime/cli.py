@@ -19,6 +19,8 @@ COMMAND_MODULES: list[str] = [
     "physhmr.runtime.calibrate",
     "physhmr.runtime.pose",
     "physhmr.drivers.cli",
+    "physhmr.training.bench_quality",
+    "physhmr.training.encoder_cli",
 ]
 
 

@@ -199,14 +199,14 @@ class EncoderTrainer:
         data_path = self.out / f"data_seed{cfg.data_seed}_w{cfg.window}_n{cfg.train_windows}.npz"
         if data_path.is_file():
             z = np.load(data_path)
-            self.train = {"x": z["x"], "y": z["y"]}
-            self.val = {"x": z["vx"], "y": z["vy"]}
+            self.train_data = {"x": z["x"], "y": z["y"]}
+            self.val_data = {"x": z["vx"], "y": z["vy"]}
         else:
-            self.train = build_windows(lib, self.train_names, cfg.train_windows, cfg.window, cfg.data_seed, desc="train")
-            self.val = build_windows(lib, self.val_names, cfg.val_windows, cfg.window, cfg.data_seed + 1000, desc="val")
-            np.savez(data_path, x=self.train["x"], y=self.train["y"], vx=self.val["x"], vy=self.val["y"])
+            self.train_data = build_windows(lib, self.train_names, cfg.train_windows, cfg.window, cfg.data_seed, desc="train")
+            self.val_data = build_windows(lib, self.val_names, cfg.val_windows, cfg.window, cfg.data_seed + 1000, desc="val")
+            np.savez(data_path, x=self.train_data["x"], y=self.train_data["y"], vx=self.val_data["x"], vy=self.val_data["y"])
         self.model = EncoderNet(cfg.hidden, cfg.layers)
-        x = self.train["x"].reshape(-1, ENCODER_INPUT_DIM)
+        x = self.train_data["x"].reshape(-1, ENCODER_INPUT_DIM)
         self.model.mu.copy_(torch.from_numpy(x.mean(0)))
         self.model.sd.copy_(torch.from_numpy(np.maximum(x.std(0), 1e-3)))
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -231,10 +231,10 @@ class EncoderTrainer:
     def evaluate(self) -> dict[str, float]:
         self.model.eval()
         with torch.no_grad():
-            x = torch.from_numpy(self.val["x"])
+            x = torch.from_numpy(self.val_data["x"])
             f, rn, r, lr, _ = self.model(x, self.model.zero_state(x.shape[0]))
         self.model.train()
-        y = self.val["y"]
+        y = self.val_data["y"]
         warm = 10  # skip the GRU's first frames
         return {
             "val/root_next_deg": float(_rot_err_deg(rn.numpy()[:, warm:], y[:, warm:, 0:6]).mean()),
@@ -252,7 +252,7 @@ class EncoderTrainer:
     def train(self) -> dict[str, float]:
         cfg = self.cfg
         t0 = time.monotonic()
-        N = self.train["x"].shape[0]
+        N = self.train_data["x"].shape[0]
         new_log = not self.log_path.is_file()
         row: dict[str, float] = {}
         with open(self.log_path, "a", newline="") as fh:
@@ -263,8 +263,8 @@ class EncoderTrainer:
                 for g in self.opt.param_groups:
                     g["lr"] = lr
                 idx = self.rng.integers(0, N, cfg.batch)
-                x = torch.from_numpy(self.train["x"][idx])
-                y = torch.from_numpy(self.train["y"][idx])
+                x = torch.from_numpy(self.train_data["x"][idx])
+                y = torch.from_numpy(self.train_data["y"][idx])
                 loss, parts = self._loss(x, y)
                 self.opt.zero_grad()
                 loss.backward()

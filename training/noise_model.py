@@ -46,6 +46,9 @@ class NoiseModel:
     """Std of a still person's keypoints, px per px of box side (measured on repeated stills)."""
     dynamic_jitter: float = 0.006
     """Std of the AR(1) keypoint jitter in motion, px per px of box side (measured, an upper bound)."""
+    jitter_speed_ref: float = 0.5
+    """Speed (box sides per second) at which the jitter reaches ``dynamic_jitter`` (from ``static_jitter`` when
+    still); chosen, not measured."""
     jitter_rho: float = 0.5
     """Lag-one correlation of the AR(1) jitter (fitted to the residual spectrum)."""
     world_jitter: float = 0.01
@@ -145,6 +148,11 @@ class NoiseModel:
 
 def _normal_cdf(x: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.vectorize(math.erf, otypes=[float])(np.asarray(x) / math.sqrt(2.0)))
+
+
+def robust_std(x: np.ndarray) -> np.ndarray:
+    """1.4826 x the median absolute deviation along axis 0 (outliers do not count)."""
+    return 1.4826 * np.median(np.abs(x - np.median(x, axis=0)), axis=0)
 
 
 def ar1(rng: np.random.Generator, shape: tuple, rho: float) -> np.ndarray:
@@ -277,7 +285,7 @@ def measure(video: Path, stills: list[Path], scales=(0.5, 0.75, 1.0), repeats: i
                 continue
             p = np.array([r.landmarks_px[SITES] for r in rs])
             c = np.array([r.confidence[SITES] for r in rs]).mean(0)
-            sd = p.std(0).mean(-1)[c > 0.5]
+            sd = robust_std(p).mean(-1)[c > 0.5]
             dev = (p - p.mean(0))[:, c > 0.5].reshape(len(p), -1)
             rhos.append(float((dev[1:] * dev[:-1]).sum() / max((dev * dev).sum(), 1e-12)))
             b = np.array([r.box for r in rs]).mean(0)
@@ -374,3 +382,42 @@ def plot_real_vs_synthetic(m: Measurements, synth: Measurements, path: str | Pat
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def synthetic_measurements(nm: NoiseModel, real: Measurements, rng: np.random.Generator) -> Measurements:
+    """The same statistics' inputs from synthetic streams through ``training.synthetic.apply_noise``:
+    standing still at the real stills' box sides, and a procedural motion at the real video's box size."""
+    from physhmr.runtime import synthetic_view as sv
+    from physhmr.sim import procedural
+
+    from .synthetic import apply_noise
+
+    size = (812, 720)
+    K = sv.intrinsics_matrix(size[0], size[1], 60.0)
+
+    def at_side(clip, side_px):
+        h = float(clip.site_pos[..., 2].max() - clip.site_pos[..., 2].min())
+        d = K[0, 0] * h / side_px  # distance that makes the body ``side_px`` tall
+        c = clip.root_pos[:, :2].mean(0)
+        T = sv.camera_from_placement(d, 1.0, 0.3, 0.0, c)
+        v = sv.view_sites(clip.site_pos, K, T, size)
+        occ = np.zeros(v.in_view[:, SITES].shape, bool)
+        return apply_noise(v, occ, rng, nm, size)
+
+    sides, stds, rhos = [], [], []
+    stand = procedural.stand(1.5)
+    for s in (real.static_side if len(real.static_side) else [300.0]):
+        px, conf, _, found = at_side(stand, float(s))
+        p = px[:, SITES]
+        b = np.concatenate([p.min(1), p.max(1)], -1).mean(0)
+        sides.append(max(b[2] - b[0], b[3] - b[1]))
+        stds.append(float(robust_std(p).mean()))
+        dev = (p - p.mean(0)).reshape(len(p), -1)
+        rhos.append(float((dev[1:] * dev[:-1]).sum() / (dev * dev).sum()))
+    ok = real.video_found.astype(bool)
+    b = real.video_box[ok]
+    side = float(np.median(np.maximum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1])))
+    clip = procedural.wave(len(real.video_found) / 30.0)
+    px, conf, world, found = at_side(clip, side)
+    box = np.concatenate([px.min(1), px.max(1)], -1)
+    return Measurements(px, world, conf, found, box, np.array(sides), np.array(stds), np.array(rhos))

@@ -151,8 +151,6 @@ _CAPSULES = [(sk.BODY_INDEX[a], sk.BODY_INDEX[b], r) for a, b, r in (
 
 def self_occlusion(body_pos: np.ndarray, site_pos: np.ndarray, cam_pos: np.ndarray, margin: float = 0.04) -> np.ndarray:
     """(T, 19) bool: the segment from the camera to the site passes through a body capsule in front of it."""
-    from physhmr.runtime.kin import SITE_BODY
-
     a = body_pos[:, [c[0] for c in _CAPSULES]]  # (T, C, 3)
     b = body_pos[:, [c[1] for c in _CAPSULES]]
     rad = np.array([c[2] for c in _CAPSULES])
@@ -176,11 +174,10 @@ def self_occlusion(body_pos: np.ndarray, site_pos: np.ndarray, cam_pos: np.ndarr
     q2 = a[:, None] + t[..., None] * u
     dist = np.linalg.norm(q1 - q2, axis=-1)
     in_front = s < L[..., 0] - margin
-    own = np.zeros((len(sk.SITE_NAMES), len(_CAPSULES)), bool)  # a site is not hidden by its own limb
-    for ci, (pa, ch, _) in enumerate(_CAPSULES):
-        for si, bb in enumerate(SITE_BODY):
-            own[si, ci] = bb in (pa, ch) or sk.PARENT_INDEX[bb] == pa and bb == ch
-    hit = (dist < rad) & in_front & (s > 0) & ~own[None]
+    # a capsule does not hide a site that lies inside it (the landmark is on that body's surface)
+    ts = np.clip(((p - a[:, None]) * u).sum(-1) / np.maximum(C, 1e-12), 0.0, 1.0)
+    inside = np.linalg.norm(p - (a[:, None] + ts[..., None] * u), axis=-1) < rad + 0.01
+    hit = (dist < rad) & in_front & (s > 0) & ~inside
     return hit.any(-1)
 
 
@@ -210,7 +207,10 @@ def apply_noise(view: sv.KeypointView, occluded: np.ndarray, rng: np.random.Gene
     side = np.maximum(box[:, 2] - box[:, 0], box[:, 3] - box[:, 1])[:, None, None]
     occ = occluded | ~in_view
     fac = np.where(occ, nm.occluded_jitter_factor, 1.0)[..., None]
-    px += side * fac * nm.dynamic_jitter * ar1(rng, px.shape, nm.jitter_rho)
+    # jitter grows from the still value to the moving one with the site's speed (box sides per second)
+    speed = np.linalg.norm(np.gradient(px, axis=0), axis=-1, keepdims=True) * 30.0 / side if T > 1 else np.zeros_like(px[..., :1])
+    amp = nm.static_jitter + (nm.dynamic_jitter - nm.static_jitter) * np.minimum(1.0, speed / nm.jitter_speed_ref)
+    px += side * fac * amp * ar1(rng, px.shape, nm.jitter_rho)
     world += fac * nm.world_jitter * ar1(rng, world.shape, nm.jitter_rho)
     # per-stream world-landmark rotation bias
     w = rng.normal(0, math.radians(nm.world_tilt_deg), 3)

@@ -1,0 +1,357 @@
+"""``physhmr bench quality``: the motion-quality benchmark (the paper's Table 1) and a real-video mode.
+
+Synthetic mode: the test split (``test_split.txt``) cut into 100-frame clips, each seen through a
+camera drawn with ``camera_seed`` (never used in training: the encoder's data uses seeds 1 and 1001)
+with the fitted noise model and the runtime's own estimators (``training/synthetic.py``).  A method
+is "keypoint stream -> world joints": ``METHODS`` maps a name to a factory ``f(context) ->
+callable(stream) -> (T, 24, 3)`` in the clip's world (the estimated camera's world, gauge-aligned;
+only estimation errors remain).  The runtime's tick semantics apply: a dropped frame gives no new
+estimate (the last one is held) and every output is ``stream.delay`` ticks late.
+
+Metrics: ``sim.metrics.clip_metrics`` (one implementation) on the 24 bodies: PA-MPJPE, WA-MPJPE,
+MPJPE (mm), ACC (m/s²), VEL (mm/frame), FS (mm/frame), HV (mm²), penetration (mm); SR with both
+thresholds (clip PA-MPJPE < 100 mm; < 50 mm on every frame).  Means are over each method's own
+successes (PA < 100 mm) and over the clips every method succeeded on.  The ``gt`` row replays the
+mocap (zero position errors; FS/HV the mocap's own).
+
+Real-video mode (``--video``): BlazePose -> static camera estimate -> Kin, and the metrics that need
+no ground truth: reprojection error of the estimate's sites against the detector's keypoints (px),
+FS on the motion's own contacts, HV, penetration, jitter.
+
+Outputs (``--out``): ``table.md``, ``table.csv``, ``chart.png``, ``per_clip.csv``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Callable
+
+import numpy as np
+
+from physhmr.sim import metrics as M
+from physhmr.sim import skeleton as sk
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CAMERA_SEED = 90210
+DEFAULT_ENCODER = REPO_ROOT / "policies" / "encoder"
+
+
+@dataclass
+class Context:
+    """What method factories may use."""
+
+    fps: float
+    encoder_path: Path | None
+    kin_config: object | None
+
+
+def _pose_frames(stream, t: int) -> SimpleNamespace:
+    return SimpleNamespace(found=bool(stream.found[t]), landmarks_px=stream.landmarks_px[t],
+                           confidence=stream.confidence[t], world=stream.world[t])
+
+
+def _camera(stream) -> SimpleNamespace:
+    return SimpleNamespace(K=stream.K, T_hat_c2w=stream.T_hat_c2w)
+
+
+def _tick_output(per_frame: list[np.ndarray | None], received: np.ndarray, delay: int) -> np.ndarray:
+    """Tick t shows the estimate of the newest received frame <= t - delay (held over drops)."""
+    T = len(received)
+    out = np.empty((T,) + per_frame[0].shape)
+    last = per_frame[0]
+    est = []
+    for t in range(T):
+        if received[t] and per_frame[t] is not None:
+            last = per_frame[t]
+        est.append(last)
+    for t in range(T):
+        out[t] = est[max(0, t - delay)]
+    return out
+
+
+def kin_method(ctx: Context, use_encoder: bool = False) -> Callable:
+    from physhmr.runtime.kin import KinematicEstimator, default_config
+
+    enc = None
+    if use_encoder:
+        from physhmr.runtime.encoder import CausalEncoder
+
+        if ctx.encoder_path is None or not (Path(ctx.encoder_path) / "encoder.onnx").is_file():
+            raise FileNotFoundError(f"kin-enc needs an encoder bundle: {ctx.encoder_path}/encoder.onnx not found")
+        enc = CausalEncoder(ctx.encoder_path)
+
+    def run(stream) -> np.ndarray:
+        kin = KinematicEstimator(_camera(stream), ctx.kin_config or default_config())
+        if enc is not None:
+            enc.reset()
+        frames: list[np.ndarray | None] = []
+        for t in range(len(stream.found)):
+            if not stream.received[t]:
+                frames.append(None)
+                continue
+            pr = _pose_frames(stream, t)
+            eo = enc.step(pr, stream.K, float(stream.dt[t])) if enc is not None else None
+            frames.append(kin.update(pr, t / ctx.fps, encoder_out=eo if pr.found else None).body_pos)
+        return _tick_output(frames, stream.received, stream.delay)
+
+    return run
+
+
+METHODS: dict[str, Callable[[Context], Callable]] = {
+    "kin": lambda ctx: kin_method(ctx, False),
+    "kin-enc": lambda ctx: kin_method(ctx, True),
+}
+"""Method registry: issue 6 adds ``track`` and ``v2a`` here."""
+
+
+# ------------------------------------------------------------------------------ synthetic mode
+
+
+def test_clips(library: Path, split_file: Path, clip_len: int = 100, max_clips: int | None = None):
+    """(name, MotionClip) of the test split cut into ``clip_len``-frame pieces (remainders dropped)."""
+    from physhmr.sim.motion import MotionLibrary
+
+    lib = MotionLibrary.load(library)
+    _, test = lib.split_names(split_file)
+    out = []
+    for n in test:
+        c = lib[n]
+        for s in range(0, c.num_frames - clip_len + 1, clip_len):
+            out.append((f"{Path(n).stem}@{s}", c, s))
+    if max_clips:
+        idx = np.linspace(0, len(out) - 1, min(max_clips, len(out))).round().astype(int)
+        out = [out[i] for i in sorted(set(idx))]
+    return [(name, c.slice(s, s + clip_len)) for name, c, s in out]
+
+
+def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int = CAMERA_SEED, noise=None):
+    """Per clip and method the metric dict; the gt row is always included."""
+    from tqdm import tqdm
+
+    from .synthetic import Noise, make_stream
+    from .noise_model import NoiseModel
+
+    noise = noise or Noise(model=NoiseModel.load())
+    runners = {m: METHODS[m](ctx) for m in methods}
+    rows = []
+    timing = {m: 0.0 for m in methods}
+    for i, (name, clip) in enumerate(tqdm(clips, desc="bench quality", unit="clip")):
+        rng = np.random.default_rng([camera_seed, i])
+        st = make_stream(clip, rng, noise=noise, name=name)
+        gt = clip.body_pos
+        rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps)})
+        for m, run in runners.items():
+            t0 = time.perf_counter()
+            pred = run(st)
+            timing[m] += time.perf_counter() - t0
+            rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps)})
+    frames = sum(len(c) for _, c in clips)
+    return rows, {m: 1000 * timing[m] / max(frames, 1) for m in methods}
+
+
+def summarise(rows: list[dict]) -> list[dict]:
+    """Per method: SR (both), means on own successes and on shared successes."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    clips = list(dict.fromkeys(r["clip"] for r in rows))
+    by = {(r["clip"], r["method"]): r for r in rows}
+    shared = [c for c in clips if all(by[(c, m)]["success_pa100"] for m in methods)]
+    out = []
+    for m in methods:
+        mine = [by[(c, m)] for c in clips]
+        own = [r for r in mine if r["success_pa100"]]
+        sh = [by[(c, m)] for c in shared]
+        row = {"method": m, "clips": len(mine), "sr_pa100": 100 * np.mean([r["success_pa100"] for r in mine]),
+               "sr_pa50_all": 100 * np.mean([r["success_pa50_all"] for r in mine]), "shared_clips": len(sh)}
+        for k in M.METRIC_NAMES:
+            row[f"{k}"] = float(np.nanmean([r[k] for r in sh])) if sh else math.nan
+            row[f"{k}_own"] = float(np.nanmean([r[k] for r in own])) if own else math.nan
+        out.append(row)
+    return out
+
+
+def write_outputs(summary: list[dict], rows: list[dict], out: Path, title: str, extra: dict | None = None) -> Path:
+    out.mkdir(parents=True, exist_ok=True)
+    keys = list(summary[0])
+    with open(out / "table.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(summary)
+    with open(out / "per_clip.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    cols = ["pa_mpjpe", "wa_mpjpe", "mpjpe", "acc", "vel", "fs", "hv", "penetration"]
+    head = "| method | SR PA<100 (%) | SR PA<50 all (%) | " + " | ".join(
+        f"{c.upper()} ({M.METRIC_UNITS[c]})" for c in cols) + " |"
+    lines = [f"# {title}", "", f"On the {summary[0]['shared_clips']} clips every method succeeded on "
+             "(PA-MPJPE < 100 mm); own-success means in brackets.", "", head,
+             "|" + "---|" * (3 + len(cols))]
+    for r in summary:
+        cells = [f"{r[c]:.1f} ({r[c + '_own']:.1f})" for c in cols]
+        lines.append(f"| {r['method']} | {r['sr_pa100']:.1f} | {r['sr_pa50_all']:.1f} | " + " | ".join(cells) + " |")
+    if extra:
+        lines += ["", "```", json.dumps(extra, indent=2), "```"]
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    _chart(summary, out / "chart.png", cols)
+    return out / "table.md"
+
+
+def _chart(summary: list[dict], path: Path, cols: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(cols) + 1, figsize=(2.3 * (len(cols) + 1), 3.4))
+    names = [r["method"] for r in summary]
+    colors = plt.cm.tab10(np.arange(len(names)))
+    for ax, c in zip(axes, cols):
+        ax.bar(names, [r[c] for r in summary], color=colors)
+        ax.set_title(f"{c.upper()}\n({M.METRIC_UNITS[c]})", fontsize=9)
+        ax.tick_params(axis="x", labelrotation=45, labelsize=8)
+    axes[-1].bar(names, [r["sr_pa100"] for r in summary], color=colors)
+    axes[-1].set_title("SR PA<100\n(%)", fontsize=9)
+    axes[-1].tick_params(axis="x", labelrotation=45, labelsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ------------------------------------------------------------------------------ real video
+
+
+def run_video(video: Path, out: Path, ctx: Context, hfov: float = 60.0, use_encoder: bool = False,
+              threads: int = 1, calibration_frames: int = 60) -> dict:
+    """Kin on a real video without ground truth; writes table.md/table.csv; returns the metrics."""
+    from tqdm import tqdm
+
+    from physhmr.runtime.camera import CameraModel, StaticCameraConfig, StaticCameraEstimator, intrinsics_from_fov
+    from physhmr.runtime.kin import KinematicEstimator, default_config
+    from physhmr.runtime.pose import PoseConfig, PoseEstimator
+    from physhmr.runtime.sources import VideoFileSource
+    from physhmr.sim.rays import project_points
+
+    pe = PoseEstimator(PoseConfig(threads=threads))
+    results, size = [], None
+    for f in tqdm(VideoFileSource(video), desc=f"BlazePose {video.name}", unit="frame"):
+        size = (f.image.shape[1], f.image.shape[0])
+        results.append(pe.process(f.image, f.timestamp))
+    if not results:
+        raise RuntimeError(f"{video}: no frames")
+    intr = intrinsics_from_fov(size[0], size[1], hfov)
+    est = StaticCameraEstimator(intr.K, StaticCameraConfig(duration_s=calibration_frames / 30.0 - 1e-3))
+    for t, r in enumerate(results[:calibration_frames]):
+        if r.found:
+            est.add(r.landmarks_px, r.confidence, r.world, t / 30.0)
+    cam = CameraModel(intr, est.estimate())
+    enc = None
+    if use_encoder:
+        from physhmr.runtime.encoder import CausalEncoder
+
+        enc = CausalEncoder(ctx.encoder_path)
+    kin = KinematicEstimator(cam, ctx.kin_config or default_config())
+    joints, reproj, sites_px = [], [], []
+    for t, r in enumerate(results):
+        eo = enc.step(r, intr.K, 1 / 30.0) if enc is not None else None
+        k = kin.update(r, t / 30.0, encoder_out=eo if r.found else None)
+        joints.append(k.body_pos)
+        px, _ = project_points(k.site_pos, intr.K, cam.T_hat_c2w)
+        sites_px.append(px)
+        if r.found and k.valid:
+            reproj.append(M.reprojection_error(px, r.landmarks_px[sk.SITE_BLAZEPOSE], r.confidence[sk.SITE_BLAZEPOSE]))
+    joints = np.array(joints)
+    res = {"video": video.name, "frames": len(results), "found": int(sum(r.found for r in results)),
+           "method": "kin-enc" if enc is not None else "kin", "reprojection_px": float(np.nanmean(reproj)),
+           **M.plausibility(joints, 30.0), "camera": cam.pose.describe()}
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "table.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(res))
+        w.writeheader()
+        w.writerow(res)
+    lines = [f"# {video.name}: {res['method']} without ground truth", "", res["camera"], "",
+             "| method | frames (found) | reprojection (px) | FS (mm/frame) | HV (mm²) | penetration (mm) | jitter (m/s³) |",
+             "|---|---|---|---|---|---|---|",
+             f"| {res['method']} | {res['frames']} ({res['found']}) | {res['reprojection_px']:.1f} | {res['fs']:.1f} | "
+             f"{res['hv']:.1f} | {res['penetration']:.1f} | {res['jitter']:.1f} |"]
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+    np.savez(out / "motion.npz", joints=joints, sites_px=np.array(sites_px))
+    return res
+
+
+# ------------------------------------------------------------------------------------- CLI
+
+
+def _shared() -> Path:
+    return Path(os.environ.get("PHYSHMR_SHARED", str(REPO_ROOT.parent / "shared")))
+
+
+def _run_cli(args) -> int:
+    from physhmr.runtime.kin import KinConfig, default_config
+
+    kin_cfg = KinConfig.from_toml(args.kin_config) if args.kin_config else default_config()
+    enc = Path(args.encoder) if args.encoder else DEFAULT_ENCODER
+    ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg)
+    out = Path(args.out)
+    if args.video:
+        video = Path(args.video)
+        if not video.is_file():
+            raise SystemExit(f"video not found: {video}")
+        res = run_video(video, out, ctx, hfov=args.hfov, use_encoder=args.video_encoder and ctx.encoder_path is not None)
+        print((out / "table.md").read_text())
+        return 0
+    methods = [m for m in args.methods.split(",") if m]
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise SystemExit(f"unknown method(s) {unknown}; known: {sorted(METHODS)}")
+    if "kin-enc" in methods and ctx.encoder_path is None:
+        print(f"note: no encoder at {enc}; dropping kin-enc")
+        methods.remove("kin-enc")
+    lib = Path(args.library)
+    if not lib.is_absolute():
+        lib = REPO_ROOT / lib
+    split = Path(args.split_file) if args.split_file else _shared() / "mocap/bandai-namco/test_split.txt"
+    for p, what in ((lib, "motion library"), (split, "test split file")):
+        if not p.is_file():
+            raise SystemExit(f"{what} not found: {p}")
+    clips = test_clips(lib, split, args.clip_len, args.max_clips)
+    rows, ms = run_synthetic(clips, methods, ctx, args.camera_seed)
+    summary = summarise(rows)
+    md = write_outputs(summary, rows, out, f"Quality benchmark: test split, {len(clips)} clips of {args.clip_len} frames, "
+                       f"camera seed {args.camera_seed}", extra={"ms_per_frame": ms})
+    print(md.read_text())
+    print(f"wrote {out}/table.md, table.csv, chart.png, per_clip.csv")
+    return 0
+
+
+def register(sub) -> None:
+    b = sub.add_parser("bench", help="benchmarks")
+    bs = b.add_subparsers(dest="bench_what", required=True, metavar="WHAT")
+    q = bs.add_parser("quality", help="motion-quality benchmark (Table 1) or a real video without ground truth")
+    q.add_argument("--methods", default="kin,kin-enc", help=f"comma list of {sorted(METHODS)} (gt is always in)")
+    q.add_argument("--library", default="data/bandai_lib.npz")
+    q.add_argument("--split-file", default=None, help="default: $PHYSHMR_SHARED/mocap/bandai-namco/test_split.txt")
+    q.add_argument("--clip-len", type=int, default=100)
+    q.add_argument("--max-clips", type=int, default=None, help="evenly spaced subset of the test clips")
+    q.add_argument("--camera-seed", type=int, default=CAMERA_SEED)
+    q.add_argument("--encoder", default=None, help=f"encoder bundle folder (default {DEFAULT_ENCODER})")
+    q.add_argument("--kin-config", default=None, help="kin TOML (default: the shipped tuned one)")
+    q.add_argument("--video", default=None, help="real-video mode (no ground truth)")
+    q.add_argument("--video-encoder", action="store_true", help="real-video mode: Kin with the encoder")
+    q.add_argument("--hfov", type=float, default=60.0, help="real-video mode: guessed horizontal FOV")
+    q.add_argument("--out", default="runs/bench_quality")
+    q.set_defaults(func=_run_cli)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="bench_quality")
+    register(p.add_subparsers(dest="command"))
+    a = p.parse_args(argv)
+    return a.func(a)
