@@ -313,10 +313,14 @@ def export_onnx(net: EncoderNet, path: str | Path, metadata: dict) -> Path:
     net = net.eval()
     x = torch.zeros(1, 4, ENCODER_INPUT_DIM)
     h0 = net.zero_state(1)
-    torch.onnx.export(_OnnxWrapper(net), (x, h0), str(path), input_names=["x", "h0"], output_names=list(OUTPUT_NAMES),
-                      dynamic_axes={"x": {0: "batch", 1: "time"}, "h0": {1: "batch"},
-                                    **{k: {0: "batch", 1: "time"} for k in OUTPUT_NAMES[:-1]}, "h": {1: "batch"}},
-                      opset_version=17, dynamo=False)
+    import warnings
+
+    with warnings.catch_warnings():  # the tracer's notes on GRU shapes: h0 is an explicit input
+        warnings.simplefilter("ignore")
+        torch.onnx.export(_OnnxWrapper(net), (x, h0), str(path), input_names=["x", "h0"], output_names=list(OUTPUT_NAMES),
+                          dynamic_axes={"x": {0: "batch", 1: "time"}, "h0": {1: "batch"},
+                                        **{k: {0: "batch", 1: "time"} for k in OUTPUT_NAMES[:-1]}, "h": {1: "batch"}},
+                          opset_version=17, dynamo=False)
     m = onnx.load(str(path))
     meta = {"encoder_input_version": ENCODER_INPUT_VERSION, "input_dim": ENCODER_INPUT_DIM, "hidden": net.hidden,
             "layers": net.layers, "feature_dim": obs_spec.FEATURE_DIM, **metadata}

@@ -1,0 +1,70 @@
+"""The quality benchmark harness on procedural clips (no shared data): gt row, Kin row, outputs."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from physhmr.sim import procedural
+from physhmr.training import bench_quality as B
+from physhmr.training.synthetic import Noise
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    clips = [("walk", procedural.walk(100 / 30.0).slice(0, 100)), ("wave", procedural.wave(100 / 30.0).slice(0, 100))]
+    ctx = B.Context(30.0, None, None)
+    rows, ms = B.run_synthetic(clips, ["kin"], ctx, camera_seed=7, noise=Noise(enabled=False))
+    out = tmp_path_factory.mktemp("bq")
+    summary = B.summarise(rows)
+    B.write_outputs(summary, rows, out, "test")
+    return rows, summary, out, clips
+
+
+def test_gt_row_is_zero_with_the_mocaps_own_feet(result):
+    rows, summary, _, clips = result
+    from physhmr.sim import metrics as M
+
+    gt = [r for r in rows if r["method"] == "gt"]
+    for r, (_, clip) in zip(gt, clips):
+        for k in ("pa_mpjpe", "wa_mpjpe", "mpjpe", "acc", "vel"):
+            assert r[k] == pytest.approx(0.0, abs=1e-6)
+        feet = clip.body_pos[:, list(M.FOOT_JOINTS)]
+        assert r["hv"] == pytest.approx(M.foot_height_variance(feet))
+        assert r["fs"] == pytest.approx(M.foot_sliding(feet, M.contact_mask(feet)))
+    assert summary[0]["method"] == "gt" and summary[0]["sr_pa100"] == 100.0
+
+
+def test_kin_row_is_plausible_on_exact_keypoints(result):
+    rows, summary, _, _ = result
+    kin = next(s for s in summary if s["method"] == "kin")
+    assert kin["sr_pa100"] == 100.0
+    assert 0 < kin["pa_mpjpe_own"] < 60.0  # mm, exact keypoints (60° FOV guess vs the true one)
+    assert np.isfinite(kin["fs_own"]) and np.isfinite(kin["hv_own"])
+
+
+def test_outputs_written(result):
+    _, summary, out, _ = result
+    for f in ("table.md", "table.csv", "chart.png", "per_clip.csv"):
+        assert (out / f).is_file() and (out / f).stat().st_size > 0
+    with open(out / "table.csv") as fh:
+        assert [r["method"] for r in csv.DictReader(fh)] == ["gt", "kin"]
+    assert "| kin |" in (out / "table.md").read_text()
+
+
+def test_tick_semantics_hold_drops_and_delay():
+    per = [np.full((2, 3), t, float) for t in range(6)]
+    received = np.array([True, True, False, True, True, True])
+    per[2] = None
+    out = B._tick_output(per, received, delay=1)
+    assert out[:, 0, 0].tolist() == [0, 0, 1, 1, 3, 4]
+
+
+def test_cli_registered():
+    from physhmr.runtime.cli import build_parser
+
+    p = build_parser()
+    a = p.parse_args(["bench", "quality", "--max-clips", "2"])
+    assert a.func is B._run_cli and a.max_clips == 2
