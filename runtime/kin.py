@@ -17,9 +17,12 @@ Per frame, from a BlazePose :class:`~physhmr.runtime.pose.PoseResult` (or any ob
    the site offsets r_i from the root are known, and the root x minimises
    sum_i c_i |(I - d_i d_i^T)(x + r_i - o)|^2 (the perpendicular distance of each site to its ray,
    the same geometry as ``sim.rays``) + w_floor (z of the lowest sole)^2; then no sole below the floor.
-3. *Causal smoothing*: one-euro filters (``runtime.pose.OneEuroFilter``) on root position, root
-   orientation and hinges; their parameters come from :class:`KinConfig` (tuned on the validation
-   split by ``training/tune_kin.py``, stored in ``configs/kin.toml``).
+3. *Causal smoothing*: the root position through a constant-velocity Kalman filter whose measurement
+   noise is anisotropic (monocular depth is several times noisier than the lateral position, and both
+   grow with distance), root orientation and hinges through one-euro filters
+   (``runtime.pose.OneEuroFilter``); optionally, feet on the floor are kept planted by a decaying
+   root shift. Parameters: :class:`KinConfig`, tuned on the validation split by ``training/tune_kin.py``
+   and shipped as ``runtime/configs/kin.toml``.
 
 No torch here; everything is numpy.
 """
@@ -44,6 +47,7 @@ NUM_SITES = len(sk.SITE_NAMES)
 SITE_BODY = np.array([sk.BODY_INDEX[s.body] for s in sk.SITES], np.int64)
 SITE_OFFSET = np.array([s.offset for s in sk.SITES], np.float64)
 FOOT_SITES = np.array([sk.SITE_INDEX[n] for n in ("left_heel", "right_heel", "left_foot_index", "right_foot_index")])
+FOOT_BODIES = np.array([sk.BODY_INDEX[n] for n in sk.FOOT_BODIES])  # ankles and toes
 FOOT_SITE_HEIGHT = 0.012  # heel / toe sites above the sole (runtime.camera.FOOT_SITE_HEIGHT)
 _HINGE_LO, _HINGE_HI = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
 
@@ -158,6 +162,51 @@ def root_from_rays(offsets: np.ndarray, keypoints_px: np.ndarray, weight: np.nda
     return np.linalg.solve(A, b)
 
 
+class RootKalman:
+    """Constant-velocity Kalman filter of a 3-D position with explicit timestamps.
+
+    Measurement covariance: (lat d)^2 I + ((dep d)^2 - (lat d)^2) v v^T, with d the distance from the
+    camera centre ``origin`` and v the unit viewing direction.  Process: white acceleration of std
+    ``accel_std`` (m/s²).
+    """
+
+    def __init__(self, accel_std: float, lateral_rel: float, depth_rel: float):
+        self.q, self.lat, self.dep = accel_std ** 2, lateral_rel, depth_rel
+        self.reset()
+
+    def reset(self) -> None:
+        self.x: np.ndarray | None = None
+        self.P = np.eye(6)
+        self.t = 0.0
+
+    def __call__(self, z: np.ndarray, t: float, origin: np.ndarray) -> np.ndarray:
+        z = np.asarray(z, float)
+        ray = z - origin
+        d = max(float(np.linalg.norm(ray)), 1e-3)
+        v = ray / d
+        R = (self.lat * d) ** 2 * np.eye(3) + ((self.dep * d) ** 2 - (self.lat * d) ** 2) * np.outer(v, v)
+        if self.x is None or t <= self.t:
+            self.x = np.concatenate([z, np.zeros(3)])
+            self.P = np.zeros((6, 6))
+            self.P[:3, :3] = R
+            self.P[3:, 3:] = np.eye(3) * 1.0  # (m/s)^2: unknown initial velocity
+            self.t = t
+            return z.copy()
+        dt = t - self.t
+        F = np.eye(6)
+        F[:3, 3:] = dt * np.eye(3)
+        Q = self.q * np.block([[dt ** 3 / 3 * np.eye(3), dt ** 2 / 2 * np.eye(3)],
+                               [dt ** 2 / 2 * np.eye(3), dt * np.eye(3)]])
+        x = F @ self.x
+        P = F @ self.P @ F.T + Q
+        S = P[:3, :3] + R
+        K = P[:, :3] @ np.linalg.inv(S)
+        self.x = x + K @ (z - x[:3])
+        self.P = P - K @ P[:3, :]
+        self.t = t
+        return self.x[:3].copy()
+
+
 @dataclass
 class KinConfig:
     """Options of the kinematic estimator (``configs/kin.toml``, ``[kin]`` table)."""
@@ -184,10 +233,18 @@ class KinConfig:
     """One-euro minimum cutoff of hinges and root orientation."""
     smooth_beta: float = 0.3
     """One-euro speed coefficient of hinges (1/(rad/s)) and root orientation."""
-    smooth_pos_min_cutoff_hz: float = 1.5
-    """One-euro minimum cutoff of the root position."""
-    smooth_pos_beta: float = 1.0
-    """One-euro speed coefficient of the root position (1/(m/s))."""
+    pos_accel_std: float = 3.0
+    """Root position Kalman filter (constant velocity): std of the white-noise acceleration, m/s²."""
+    pos_lateral_rel: float = 0.003
+    """Measurement std of the rays' root position across the viewing direction, per metre of distance."""
+    pos_depth_rel: float = 0.015
+    """Measurement std along the viewing direction (depth), per metre of distance."""
+    contact_height: float = 0.04
+    """A foot joint (ankle or toe) lower than this (m) is taken to be on the floor (causal, from the estimate)."""
+    contact_lock: float = 0.0
+    """Share of a planted foot's horizontal slip removed each frame by shifting the root (0: off)."""
+    contact_leak: float = 0.1
+    """Per-frame decay of that accumulated root shift back towards the rays' root position."""
     reset_after_s: float = 0.5
     """A gap without a valid frame longer than this restarts the track (filters and IK start)."""
 
@@ -222,10 +279,14 @@ class KinConfig:
         return cfg
 
     def validate(self, where: str = "KinConfig") -> None:
-        for name in ("smooth_min_cutoff_hz", "smooth_pos_min_cutoff_hz", "reset_after_s"):
+        for name in ("smooth_min_cutoff_hz", "reset_after_s", "pos_accel_std", "pos_lateral_rel", "pos_depth_rel"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{where}: kin.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("smooth_beta", "smooth_pos_beta", "floor_weight", "ik_prior_prev", "ik_prior_zero", "ik_damping"):
+        if not (0.0 <= self.contact_lock <= 1.0 and 0.0 <= self.contact_leak <= 1.0):
+            raise ValueError(f"{where}: kin.contact_lock and kin.contact_leak must be in [0, 1], got "
+                             f"{self.contact_lock}, {self.contact_leak}")
+        for name in ("smooth_beta", "floor_weight", "ik_prior_prev", "ik_prior_zero", "ik_damping",
+                     "contact_height"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{where}: kin.{name} must be >= 0, got {getattr(self, name)}")
         if self.ik_iterations < 1 or self.ik_first_iterations < 1 or self.size_window < 1:
@@ -309,10 +370,12 @@ class KinematicEstimator:
         self._rp = np.zeros(3)
         self._R = np.eye(3)
         self._q = np.zeros(sk.NUM_HINGES)
-        self._f_pos = OneEuroFilter(self.cfg.smooth_pos_min_cutoff_hz, self.cfg.smooth_pos_beta)
+        self._f_pos = RootKalman(self.cfg.pos_accel_std, self.cfg.pos_lateral_rel, self.cfg.pos_depth_rel)
         self._f_rot = OneEuroFilter(self.cfg.smooth_min_cutoff_hz, self.cfg.smooth_beta)
         self._f_q = OneEuroFilter(self.cfg.smooth_min_cutoff_hz, self.cfg.smooth_beta)
         self._quat_prev: np.ndarray | None = None
+        self._offset = np.zeros(3)  # root shift that keeps planted feet planted
+        self._anchors: list[np.ndarray | None] = [None] * len(FOOT_BODIES)
 
     # ------------------------------------------------------------------------------------------
 
@@ -403,7 +466,7 @@ class KinematicEstimator:
         except ValueError:
             return self._held(timestamp)
         # smoothing (causal)
-        x = self._f_pos(x, timestamp)
+        x = self._f_pos(x, timestamp, self.T_c2w[:3, 3])
         quat = rot.mat_to_quat(R)
         if self._quat_prev is not None and float(quat @ self._quat_prev) < 0:
             quat = -quat
@@ -415,10 +478,30 @@ class KinematicEstimator:
         if low < 0.0:  # never below the floor
             x = x + np.array([0.0, 0.0, -low])
             pos, sp = pos + np.array([0.0, 0.0, -low]), sp + np.array([0.0, 0.0, -low])
+        if cfg.contact_lock > 0:
+            shift = self._plant_feet(pos[0])
+            x, pos, sp = x + shift, pos + shift, sp + shift
         frame = KinFrame(x, quat, q, True, float(np.mean(np.where(w > 0, w, 0.0))), timestamp, pos[0], sp[0], fit)
         self._last = frame
         self._last_valid_t = timestamp
         return frame
+
+    def _plant_feet(self, body_pos: np.ndarray) -> np.ndarray:
+        """Horizontal root shift (3,) that removes ``contact_lock`` of the slip of feet on the floor."""
+        cfg = self.cfg
+        self._offset *= 1.0 - cfg.contact_leak
+        feet = body_pos[FOOT_BODIES] + self._offset
+        contact = feet[:, 2] < cfg.contact_height
+        slips = [self._anchors[j] - feet[j, :2] for j in range(len(FOOT_BODIES))
+                 if contact[j] and self._anchors[j] is not None]
+        if slips:
+            d = np.mean(slips, axis=0)
+            n = float(np.linalg.norm(d))
+            if n < 0.15:  # a larger jump is a new step, not a slip
+                self._offset[:2] += cfg.contact_lock * d
+        feet = body_pos[FOOT_BODIES] + self._offset
+        self._anchors = [feet[j, :2].copy() if contact[j] else None for j in range(len(FOOT_BODIES))]
+        return self._offset.copy()
 
     def _from_encoder(self, enc) -> tuple[np.ndarray, np.ndarray]:
         r6 = np.asarray(enc.root_rot_cam, float).reshape(6)

@@ -15,7 +15,7 @@ from physhmr.sim import skeleton as sk
 from physhmr.sim.rays import project_points
 
 W, H = 1280, 720
-RAW = dict(smooth_min_cutoff_hz=1000.0, smooth_pos_min_cutoff_hz=1000.0)  # smoothing off
+RAW = dict(smooth_min_cutoff_hz=1000.0, pos_accel_std=1e4)  # smoothing (nearly) off
 
 
 @pytest.fixture(scope="module")

@@ -22,11 +22,12 @@ from .bench_quality import Context, kin_method
 
 VAL_SEED = 4242
 GRID = {
-    "smooth_min_cutoff_hz": [0.5, 1.0, 2.0, 4.0],
-    "smooth_beta": [0.0, 0.1, 0.3, 1.0],
-    "smooth_pos_min_cutoff_hz": [0.3, 0.6, 1.0, 2.0],
-    "smooth_pos_beta": [0.0, 0.3, 1.0, 3.0],
-    "floor_weight": [0.0, 0.3, 1.0, 3.0],
+    "pos_accel_std": [0.75, 1.5, 3.0],
+    "pos_depth_rel": [0.015, 0.03, 0.06],
+    "floor_weight": [0.3, 1.0, 3.0],
+    "contact_lock": [0.0, 0.5, 0.8],
+    "smooth_min_cutoff_hz": [1.0, 2.0, 4.0, 8.0],
+    "smooth_beta": [0.0, 0.3, 1.0],
 }
 
 
