@@ -4,8 +4,9 @@ Pure numpy/OpenCV, no inference. Constants follow MediaPipe's pose graphs (media
 ``pose_detection_cpu.pbtxt``, ``pose_detection_to_roi.pbtxt``, ``pose_landmarks_to_roi.pbtxt``,
 ``pose_landmark_by_roi_cpu.pbtxt``); the values are written beside the code that uses them.
 
-Pixel convention everywhere in this module's *outputs*: OpenCV's, pixel centres at integer
-coordinates (so a point projected with a calibrated K lands where the landmark is reported).
+Pixel convention: OpenCV's pixel indices (pixel centres at integers), the same numbers as
+MediaPipe's normalised coordinates times the image size. Crops are sampled exactly as MediaPipe
+samples them (see ``Roi.crop_to_image``).
 """
 
 from __future__ import annotations
@@ -155,12 +156,15 @@ class Roi:
         return local @ rotation2(self.angle).T + np.array([self.cx, self.cy])
 
     def crop_to_image(self, out_size: int) -> np.ndarray:
-        """2x3 affine from crop pixel indices (out_size x out_size) to image pixel indices."""
-        s = self.size / out_size
-        r = rotation2(self.angle) * s
-        # corner convention: image_c = c + R s (crop_c - out/2); index = corner - 0.5 on both sides
-        centre = np.array([self.cx + 0.5, self.cy + 0.5])
-        t = centre - r @ np.array([out_size / 2, out_size / 2]) + r @ np.array([0.5, 0.5]) - 0.5
+        """2x3 affine from crop coordinates (0..out_size, as the model's outputs) to image pixels.
+
+        MediaPipe's sampling: the ROI's corners map onto the crop's corners (0, 0) ... (out_size,
+        out_size) with OpenCV treating both as pixel-index coordinates, and the model's landmark
+        coordinates come back through the same map. Matching that matters: half a pixel of input
+        shift moves the detector's body keypoint by several image pixels.
+        """
+        r = rotation2(self.angle) * (self.size / out_size)
+        t = np.array([self.cx, self.cy]) - r @ np.array([out_size / 2, out_size / 2])
         return np.hstack([r, t[:, None]])
 
 

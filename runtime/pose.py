@@ -235,8 +235,8 @@ class PoseEstimator:
         s = DETECTOR_INPUT / max(h, w)
         pad_x = (DETECTOR_INPUT - w * s) / 2
         pad_y = (DETECTOR_INPUT - h * s) / 2
-        # image index -> input index, letterboxed: corner_in = corner_img * s + pad
-        m = np.array([[s, 0, pad_x + 0.5 * s - 0.5], [0, s, pad_y + 0.5 * s - 0.5]])
+        # image pixels -> input pixels, letterboxed (MediaPipe's sampling: no half-pixel terms)
+        m = np.array([[s, 0, pad_x], [0, s, pad_y]])
         crop = cv2.warpAffine(image_bgr, m, (DETECTOR_INPUT, DETECTOR_INPUT), flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
         x = self._det_buf
@@ -248,9 +248,9 @@ class PoseEstimator:
                                                self.config.min_detection_score)
         dets = []
         for score, box, kp in weighted_nms(boxes, kps, scores, self.config.nms_iou):
-            # normalised input coords -> image pixel indices
-            bx = (box.reshape(2, 2) * DETECTOR_INPUT - [pad_x, pad_y]) / s - 0.5
-            kx = (kp * DETECTOR_INPUT - [pad_x, pad_y]) / s - 0.5
+            # normalised input coords -> image pixels
+            bx = (box.reshape(2, 2) * DETECTOR_INPUT - [pad_x, pad_y]) / s
+            kx = (kp * DETECTOR_INPUT - [pad_x, pad_y]) / s
             dets.append(Detection(score, bx.reshape(4).astype(np.float32), kx.astype(np.float32)))
         return dets
 
@@ -280,8 +280,7 @@ class PoseEstimator:
         xy = raw[:, :2] / LANDMARK_INPUT
         if self.config.refine_heatmap:
             xy = refine_from_heatmap(xy, out["Identity_3"][0])
-        crop_idx = xy * LANDMARK_INPUT - 0.5  # corner convention -> crop pixel indices
-        px = crop_idx @ a[:, :2].T + a[:, 2]
+        px = (xy * LANDMARK_INPUT) @ a[:, :2].T + a[:, 2]
         world = out["Identity_4"].reshape(NUM_MODEL_LANDMARKS, 3)[:NUM_LANDMARKS].copy()
         world[:, :2] = world[:, :2] @ rotation2(roi.angle).T
         sig = lambda v: 1.0 / (1.0 + np.exp(-v))  # noqa: E731

@@ -105,11 +105,10 @@ def test_roi_from_alignment_points():
 def test_crop_affine_maps_centre_and_corners():
     roi = Roi(cx=320.0, cy=240.0, size=200.0, angle=0.3)
     a = roi.crop_to_image(256)
-    # crop pixel centre (127.5, 127.5) is the crop's geometric centre
-    np.testing.assert_allclose(a @ [127.5, 127.5, 1.0], [320.0, 240.0], atol=1e-9)
-    # crop corner (-0.5, -0.5) in index convention is the ROI's top-left corner
-    np.testing.assert_allclose(a @ [-0.5, -0.5, 1.0], roi.corners()[0], atol=1e-9)
-    np.testing.assert_allclose(a @ [255.5, 255.5, 1.0], roi.corners()[2], atol=1e-9)
+    # MediaPipe's map: crop (128, 128) is the ROI centre, crop (0, 0) and (256, 256) its corners
+    np.testing.assert_allclose(a @ [128.0, 128.0, 1.0], [320.0, 240.0], atol=1e-9)
+    np.testing.assert_allclose(a @ [0.0, 0.0, 1.0], roi.corners()[0], atol=1e-9)
+    np.testing.assert_allclose(a @ [256.0, 256.0, 1.0], roi.corners()[2], atol=1e-9)
 
 
 def test_heatmap_refinement_moves_to_peak_and_respects_confidence():
