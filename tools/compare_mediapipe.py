@@ -82,8 +82,8 @@ def compare(ref_path: Path) -> None:
     ref = json.loads(ref_path.read_text())
     pe = PoseEstimator()
     print(f"reference: mediapipe {ref['mediapipe']}")
-    print("| input | mean px | median px | max px | world max m | detection score (ours / MediaPipe) |")
-    print("|---|---|---|---|---|---|")
+    print("| input | mean px | median px | max px | world max m | detection score (ours / MediaPipe) | detection keypoints max px |")
+    print("|---|---|---|---|---|---|---|")
     for path, r in ref["images"].items():
         img = cv2.imread(path)
         if img is None or r is None:
@@ -94,8 +94,9 @@ def compare(ref_path: Path) -> None:
         det = pe.detect(img)
         e = np.linalg.norm(ours.landmarks_px - np.array(r["px"]), axis=1)
         wmax = float(np.abs(ours.world - np.array(r["world"])).max())
+        kp = float(np.abs(det[0].keypoints - np.array(r["detection_keypoints"])).max())
         print(f"| {Path(path).name} (first frame) | {e.mean():.2f} | {np.median(e):.2f} | {e.max():.2f} | {wmax:.3f} | "
-              f"{det[0].score:.4f} / {r['detection_score']:.4f} |")
+              f"{det[0].score:.4f} / {r['detection_score']:.4f} | {kp:.2f} |")
     if ref.get("video"):
         v = ref["video"]
         pe.reset()
@@ -108,7 +109,7 @@ def compare(ref_path: Path) -> None:
             errs.append(np.linalg.norm(ours.landmarks_px - np.array(rp), axis=1))
         e = np.array(errs)
         print(f"| {Path(v['path']).name} ({len(v['px'])} frames, tracking) | {e.mean():.2f} | {np.median(e):.2f} | "
-              f"{e.max():.2f} | - | - |")
+              f"{e.max():.2f} | - | - | - |")
         if missing:
             print(f"({missing} frames where one side found nobody)")
 
