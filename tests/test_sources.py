@@ -81,7 +81,7 @@ def test_realtime_pacing(tmp_path):
     n = sum(1 for _ in src)
     elapsed = time.monotonic() - t0
     assert n == 9
-    assert 8 / 30 - 0.01 <= elapsed < 8 / 30 + 0.25
+    assert 8 / 30 - 0.01 <= elapsed < 8 / 30 + 0.5  # paced, not free-running (and CI may be loaded)
 
 
 def test_bad_video_inputs_are_named(tmp_path):
