@@ -15,8 +15,10 @@ import sys
 COMMAND_MODULES: list[str] = [
     "physhmr.sim.cli",
     "physhmr.training.cli",
+    "physhmr.runtime.motion_cli",
     "physhmr.runtime.calibrate",
     "physhmr.runtime.pose",
+    "physhmr.drivers.cli",
 ]
 
 
