@@ -306,6 +306,26 @@ class VirtualCamera:
         if len(self.size) != 2 or min(self.size) <= 0:
             raise ValueError(f"VirtualCamera.size must be (width, height) > 0, got {self.size}")
 
+    @classmethod
+    def looking_at(cls, eye, target, size: tuple[int, int] = (640, 480), hfov_deg: float = 60.0) -> "VirtualCamera":
+        """A level-horizon camera at ``eye`` looking at ``target`` (world Z-up), square pixels."""
+        eye, target = np.asarray(eye, float), np.asarray(target, float)
+        z = target - eye
+        if np.linalg.norm(z) < 1e-9:
+            raise ValueError("VirtualCamera.looking_at: eye and target coincide")
+        z = z / np.linalg.norm(z)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        if np.linalg.norm(x) < 1e-6:
+            raise ValueError("VirtualCamera.looking_at: looking straight up or down")
+        x = x / np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+        T[:3, 3] = eye
+        w, h = size
+        f = (w / 2) / np.tan(np.radians(hfov_deg) / 2)
+        K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]])
+        return cls(K, T, size)
+
 
 @dataclass
 class SyntheticSource(Source):
@@ -346,6 +366,13 @@ class SyntheticSource(Source):
         self.visible = (depth > 1e-6) & (k[..., 0] >= 0) & (k[..., 0] <= w - 1) & (k[..., 1] >= 0) & (k[..., 1] <= h - 1)
         index = {n: i for i, n in enumerate(self.site_names)}
         self._sticks = [(index[a], index[b]) for a, b in STICKS if a in index and b in index]
+
+    @classmethod
+    def from_motion_clip(cls, clip, camera: VirtualCamera, **kwargs) -> "SyntheticSource":
+        """A source seeing a ``sim.motion.MotionClip``'s keypoint sites (``skeleton.SITE_NAMES``)."""
+        from physhmr.sim import skeleton
+
+        return cls(clip.site_pos, skeleton.SITE_NAMES, camera, rate=clip.fps, **kwargs)
 
     def render(self, t: int) -> np.ndarray:
         w, h = self.camera.size

@@ -201,3 +201,22 @@ def test_perception_modules_do_not_import_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_synthetic_source_from_motion_clip_feeds_zero_rays():
+    from physhmr.sim import procedural, skeleton
+    from physhmr.sim.rays import ray_displacements
+
+    clip = procedural.walk(duration=1.0, fps=30.0)
+    cam = VirtualCamera.looking_at([0.5, -4.0, 1.3], [0.5, 0.0, 0.9], size=(640, 480))
+    frames = list(SyntheticSource.from_motion_clip(clip, cam))
+    assert len(frames) == clip.site_pos.shape[0]
+    assert all(f.keypoints_visible.all() for f in frames)
+    ray = skeleton.RAY_SITE_INDEX
+    kp = np.stack([f.keypoints_px[ray] for f in frames])
+    obs = ray_displacements(kp, np.ones(kp.shape[:2]), frames[0].K, cam.T_c2w, clip.site_pos[:, ray], clip.root_quat)
+    np.testing.assert_allclose(obs[..., :3], 0.0, atol=1e-4)  # float32 keypoints
+    # the walker moves across the image (camera looks along +y, walk goes along +x)
+    assert frames[-1].keypoints_px[:, 0].mean() - frames[0].keypoints_px[:, 0].mean() > 50
+    with pytest.raises(ValueError, match="straight up or down"):
+        VirtualCamera.looking_at([0, 0, 3], [0, 0, 0])
