@@ -133,3 +133,17 @@ def split_ray_obs(obs: Array) -> tuple[Array, Array]:
     and "ray_conf" (..., J) fields (sim.obs_spec order)."""
     rays = obs[..., :3]
     return rays.reshape(tuple(rays.shape[:-2]) + (rays.shape[-2] * 3,)), obs[..., 3]
+
+
+def ray_keypoints_from_blazepose(landmarks_px: Array, confidence: Array) -> tuple[Array, Array]:
+    """The 12 ray keypoints (``skeleton.RAY_SITE_NAMES`` order) from BlazePose's 33 landmarks.
+
+    landmarks_px (..., 33, 2), confidence (..., 33) → (..., 12, 2), (..., 12).
+    """
+    from physhmr.sim.skeleton import RAY_SITE_BLAZEPOSE
+
+    if landmarks_px.shape[-2:] != (33, 2) or confidence.shape[-1:] != (33,):
+        raise ValueError(f"expected BlazePose landmarks (..., 33, 2) and confidence (..., 33), got "
+                         f"{tuple(landmarks_px.shape)} and {tuple(confidence.shape)}")
+    idx = [int(i) for i in RAY_SITE_BLAZEPOSE]
+    return landmarks_px[..., idx, :], confidence[..., idx]

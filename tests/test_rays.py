@@ -140,3 +140,19 @@ def test_split_matches_obs_spec_fields():
     assert rays.shape == (3, sizes["rays"]) and rc.shape == (3, sizes["ray_conf"])
     np.testing.assert_array_equal(rays[:, 3:6], obs[:, 1, :3])  # site-major
     np.testing.assert_array_equal(rc, conf)
+
+
+def test_ray_keypoints_from_blazepose_picks_the_12_sites():
+    from physhmr.runtime.pose import LANDMARK_INDEX
+    from physhmr.sim import skeleton
+    from physhmr.sim.rays import ray_keypoints_from_blazepose
+
+    lm = np.arange(33 * 2, dtype=float).reshape(1, 33, 2)
+    conf = np.arange(33, dtype=float)[None] / 33
+    kp, c = ray_keypoints_from_blazepose(lm, conf)
+    assert kp.shape == (1, 12, 2) and c.shape == (1, 12)
+    for j, name in enumerate(skeleton.RAY_SITE_NAMES):
+        np.testing.assert_array_equal(kp[0, j], lm[0, LANDMARK_INDEX[name]])
+        assert c[0, j] == conf[0, LANDMARK_INDEX[name]]
+    with pytest.raises(ValueError, match=r"\(\.\.\., 33, 2\)"):
+        ray_keypoints_from_blazepose(np.zeros((17, 2)), np.zeros(17))
