@@ -121,3 +121,22 @@ def test_training_clips_exclude_test_split(tmp_path):
     names = {c.name for c in train}
     assert names == {"dataset-1_walk_active_001"}
     assert not names & set(test)
+
+
+def test_evaluate_full_clips_and_report(bank, tmp_path):
+    from physhmr.training.config import EnvConfig
+    from physhmr.training.evaluate import evaluate, rollout_clips, summarize, write_report
+    cfg = EnvConfig()
+    zero = lambda obs: np.zeros((obs.shape[0], 69), np.float32)  # noqa: E731
+    res = evaluate(bank, zero, cfg, progress=False)
+    assert [r.frames for r in res] == list(bank.lengths)
+    assert all(r.success for r in res)  # the PD feed-forward base holds a standing wave
+    assert all(0 < r.mpjpe_g < 100 for r in res)
+    summ = write_report(res, tmp_path, "t")
+    assert summ["all"]["SR"] == 1.0 and (tmp_path / "table.md").read_text().count("|") > 10
+    # a policy that pushes every joint to its residual limit fails the clip (mean error > 0.5 m)
+    wild = lambda obs: np.ones((obs.shape[0], 69), np.float32)  # noqa: E731
+    bad = summarize(evaluate(bank, wild, EnvConfig(action_scale=1.0), progress=False))
+    assert bad["all"]["SR"] < 1.0
+    (pos, qpos), = rollout_clips(bank, zero, cfg, np.array([0]), progress=False).values()
+    assert pos.shape == (bank.lengths[0], 24, 3) and qpos.shape == (bank.lengths[0], 76)

@@ -98,6 +98,18 @@ def _eval_teacher(args) -> int:
 
     results = evaluate(bank, policy, env_cfg)
     out = Path(args.out)
+    if args.render:
+        import os
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        from .evaluate import render_side_by_side, rollout_clips
+        if args.render not in bank.names:
+            raise SystemExit(f"--render {args.render!r}: not among the evaluated clips")
+        c = bank.names.index(args.render)
+        (_, qpos), = rollout_clips(bank, policy, env_cfg, np.array([c]), progress=False).values()
+        clip = clips[c]
+        ref_q = np.concatenate([clip.root_pos, clip.root_quat, clip.hinges], axis=1)
+        path = render_side_by_side(qpos, ref_q, out / f"{args.render}.mp4")
+        print(f"rendered {path}")
     summ = write_report(results, out, f"Teacher on the {args.split} split ({len(results)} clips)")
     print((out / "table.md").read_text())
     print(json.dumps(summ["all"], indent=2))
@@ -140,6 +152,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--max-clips", type=int, default=0)
     v.add_argument("--threads", type=int, default=1)
     v.add_argument("--out", default="runs/eval_teacher")
+    v.add_argument("--render", default=None, metavar="CLIP", help="also render this clip beside its reference (mp4)")
     v.set_defaults(func=_eval_teacher)
 
     p = sub.add_parser("plot", help="training curve PNG from a log.csv")

@@ -54,16 +54,19 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
                       root_linvel=bank.body_vel[g, 0], root_angvel=bank.body_angvel[g, 0], hinge_vel=bank.dof_vel[g])
         T = int(bank.lengths[chunk].max())
         rec = np.zeros((len(chunk), T, 24, 3))
+        qrec = np.zeros((len(chunk), T, env.sim.qpos.shape[1]))
         rec[:, 0] = env.sim.body_pos
+        qrec[:, 0] = env.sim.qpos
         for t in range(1, T):
             obs = teacher_obs(BodyState.from_sim(env.sim), bank.state(env.next_ref_index()))
             act = policy(obs)
             env.sim.step(env.targets(act))
             env.frame = np.minimum(env.frame + 1, bank.lengths[env.clip] - 1)
             rec[:, t] = env.sim.body_pos
+            qrec[:, t] = env.sim.qpos
             bar.update(int((t < bank.lengths[chunk]).sum()))
         for i, c in enumerate(chunk):
-            out[int(c)] = rec[i, :bank.lengths[c]]
+            out[int(c)] = (rec[i, :bank.lengths[c]], qrec[i, :bank.lengths[c]])
     bar.close()
     return out
 
@@ -72,7 +75,7 @@ def evaluate(bank: ReferenceBank, policy, env_cfg: EnvConfig, clip_ids=None, fps
              progress: bool = True) -> list[ClipResult]:
     sims = rollout_clips(bank, policy, env_cfg, clip_ids, progress=progress)
     results = []
-    for c, pred in sims.items():
+    for c, (pred, _) in sims.items():
         s = bank.starts[c]
         gt = bank.body_pos[s:s + bank.lengths[c]]
         err = metrics.per_frame_global_error(pred, gt)
@@ -115,3 +118,43 @@ def write_report(results: list[ClipResult], out_dir: str | Path, title: str) -> 
                      f"{v['ACC']:.2f} | {v['VEL']:.2f} |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
     return summ
+
+
+def render_side_by_side(sim_qpos: np.ndarray, ref_qpos: np.ndarray, out: str | Path, fps: float = 30.0,
+                        width: int = 480, height: int = 480) -> Path:
+    """Simulated humanoid (left) beside its reference (right), one tracking camera, mp4."""
+    import cv2
+    import mujoco
+
+    from physhmr.sim.humanoid import build_model
+    model = build_model()
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+    data = mujoco.MjData(model)
+    renderer = mujoco.Renderer(model, height, width)
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cam.distance, cam.azimuth, cam.elevation = 3.5, 135.0, -15.0
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    w = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), fps, (2 * width, height))
+    if not w.isOpened():
+        raise RuntimeError(f"{out}: OpenCV cannot open an 'mp4v' writer")
+    try:
+        for t in range(min(len(sim_qpos), len(ref_qpos))):
+            frames = []
+            for q, label in ((sim_qpos[t], "simulated"), (ref_qpos[t], "reference")):
+                data.qpos[:] = q
+                mujoco.mj_kinematics(model, data)
+                cam.lookat[:] = [ref_qpos[t, 0], ref_qpos[t, 1], 0.9]
+                renderer.update_scene(data, camera=cam)
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+                renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+                img = np.ascontiguousarray(renderer.render()[:, :, ::-1])
+                cv2.putText(img, label, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.7, (20, 20, 20), 2)
+                frames.append(img)
+            w.write(np.hstack(frames))
+    finally:
+        w.release()
+        renderer.close()
+    return out

@@ -1,0 +1,78 @@
+"""Teacher-training throughput: (control steps/s × mj_step per control step, during training incl. PPO
+updates) ÷ raw ``mj_step`` rate of the same model on the same threads; time per PPO update; peak RSS.
+
+    python bench/teacher.py [--iters 8] [--envs 96] [--library data/bandai_lib.npz]
+
+Uses the walk clips of the library when it exists, else procedural clips (sim/procedural.py).
+Training and the raw rate are measured back to back in one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import tempfile
+import time
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+
+from physhmr.sim.humanoid import build_model
+from physhmr.sim.physics_spec import PHYSICS_SPEC
+
+
+def raw_mj_step_rate(nthread: int, n: int, seconds: float = 3.0) -> float:
+    model = build_model()
+    d0 = mujoco.MjData(model)
+    mujoco.mj_forward(model, d0)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, d0, state, spec)
+    init = np.tile(state, (n, 1))
+    nstep = 8 * PHYSICS_SPEC.steps_per_control
+    ctrl = np.zeros((n, nstep, model.nu))
+    datas = [mujoco.MjData(model) for _ in range(nthread)]
+    steps = 0
+    with mujoco.rollout.Rollout(nthread=nthread) as r:
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            r.rollout(model, datas, init, ctrl, nstep=nstep)
+            steps += n * nstep
+    return steps / (time.perf_counter() - t0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iters", type=int, default=8)
+    ap.add_argument("--envs", type=int, default=96)
+    ap.add_argument("--library", default="data/bandai_lib.npz")
+    args = ap.parse_args(argv)
+    from physhmr.training.config import load_config
+    from physhmr.training.reference import ReferenceBank
+    from physhmr.training.runner import TeacherRunner, resolve
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = load_config("configs/teacher.toml" if resolve("configs/teacher.toml").is_file() else None,
+                          {"env": {"num_envs": args.envs}, "run": {"out_dir": tmp, "library": args.library,
+                                                                     "clip_filter": ["walk"], "total_steps": 10 ** 12}})
+        bank = None
+        if not resolve(args.library).is_file():
+            from physhmr.sim import procedural
+            bank = ReferenceBank.from_clips([procedural.walk(), procedural.wave()])
+        r = TeacherRunner(cfg, bank=bank, quiet=True)
+        r.iterate()  # warm-up (critic warm-up iteration, allocations)
+        rows = [r.iterate() for _ in range(args.iters)]
+    sps = sum(cfg.ppo.horizon * cfg.env.num_envs for _ in rows) / sum(x["rollout_s"] + x["update_s"] for x in rows)
+    upd = float(np.median([x["update_s"] for x in rows]))
+    roll = float(np.median([x["rollout_s"] for x in rows]))
+    raw = raw_mj_step_rate(cfg.env.nthread, args.envs)
+    ratio = sps * PHYSICS_SPEC.steps_per_control / raw
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"| envs | threads | training control steps/s | mj_step/s in training | raw mj_step/s | ratio | rollout s/iter | PPO update s/iter | peak RSS MB |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| {args.envs} | {cfg.env.nthread} | {sps:,.0f} | {sps * PHYSICS_SPEC.steps_per_control:,.0f} | {raw:,.0f} | "
+          f"{ratio:.2f} | {roll:.2f} | {upd:.2f} | {rss:,.0f} |")
+
+
+if __name__ == "__main__":
+    main()
