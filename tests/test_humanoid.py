@@ -251,3 +251,11 @@ def test_random_targets_never_diverge():
         for _ in range(40):
             assert not v.step_actions(rng.uniform(-0.3, 0.3, (16, 69))).any()
     assert np.all(np.isfinite(v.qpos))
+
+
+def test_fall_detection():
+    from physhmr.sim.rotations import quat_from_axis
+    v = VecShadowSim(2)
+    lying = quat_from_axis("y", np.pi / 2)  # pitched forward 90°: lying on the floor
+    v.reset(None, [[0, 0, sk.standing_height()], [0, 0, 0.15]], [[1, 0, 0, 0], lying], np.zeros((2, 69)))
+    assert v.fallen().tolist() == [False, True]

@@ -262,8 +262,20 @@ class TeacherRunner:
             w.writerow(row)
 
     def train(self) -> dict:
+        """Iterate until the budget, ``max_iters`` or ``max_minutes``; SIGTERM/Ctrl-C stop cleanly
+        with a checkpoint (the run resumes from it with ``--resume``)."""
+        import signal
         from tqdm import tqdm
         cfg = self.cfg
+        stop = {"flag": False}
+
+        def _term(signum, frame):  # finish the current iteration, then checkpoint and return
+            stop["flag"] = True
+        old = None
+        try:
+            old = signal.signal(signal.SIGTERM, _term)
+        except ValueError:  # not the main thread
+            pass
         start = time.monotonic()
         last_ck = time.monotonic()
         bar = None
@@ -287,10 +299,16 @@ class TeacherRunner:
                     break
                 if cfg.run.max_minutes and time.monotonic() - start > 60 * cfg.run.max_minutes:
                     break
+                if stop["flag"]:
+                    break
+        except KeyboardInterrupt:
+            pass
         finally:
             self.save_checkpoint()
             if bar is not None:
                 bar.close()
+            if old is not None:
+                signal.signal(signal.SIGTERM, old)
         return row
 
 
