@@ -8,7 +8,11 @@ STAMP   := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: demo test venv gl bench clean
+.PHONY: demo test venv gl bench clean tflite-ref
+
+# original BlazePose tflite files: the reference of the ONNX parity test (Apache-2.0, from PyPI's
+# mediapipe==0.10.21 wheel); best effort — without them that one test skips with its reason
+TFLITE_DIR ?= $(HOME)/.cache/physhmr/blazepose_tflite
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -30,7 +34,15 @@ gl:
 demo: gl $(STAMP)
 	$(BIN)/physhmr demo --out out/demo
 
-test: gl $(STAMP)
+$(TFLITE_DIR)/pose_landmark_full.tflite: | $(STAMP)
+	-@mkdir -p $(TFLITE_DIR)/wheel && \
+	  $(BIN)/python -m pip download -q --no-deps mediapipe==0.10.21 -d $(TFLITE_DIR)/wheel && \
+	  $(BIN)/python tools/convert_blazepose.py --wheel $(TFLITE_DIR)/wheel/mediapipe-0.10.21-*.whl --extract-tflite $(TFLITE_DIR); \
+	  rm -rf $(TFLITE_DIR)/wheel
+
+tflite-ref: $(TFLITE_DIR)/pose_landmark_full.tflite
+
+test: gl $(STAMP) tflite-ref
 	$(BIN)/python -m pytest -p no:cacheprovider
 
 bench: $(STAMP)
