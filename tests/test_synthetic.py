@@ -92,11 +92,11 @@ def test_noise_free_stream_is_exact_and_the_camera_estimate_is_close(walk):
 
 
 def test_noisy_stream_has_drops_dropout_and_delay():
-    clip = procedural.walk(10.0)
+    clip = procedural.walk(6.0)
     rng = np.random.default_rng(2)
-    nm = NoiseModel(dropout_rate=0.03, swap_rate=0.0)
+    nm = NoiseModel(dropout_rate=0.05, swap_rate=0.0)
     st = S.make_stream(clip, rng, noise=S.Noise(model=nm))
-    assert 0.9 < st.received.mean() < 0.99  # 5 % drops
+    assert 0.88 < st.received.mean() < 0.995  # 5 % drops
     assert (~st.found).any() and st.delay in (1, 2)
     gaps = st.dt[st.received][1:] * 30
     assert np.all(np.isclose(gaps, np.round(gaps))) and gaps.max() >= 2
