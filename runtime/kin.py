@@ -21,7 +21,8 @@ Per frame, from a BlazePose :class:`~physhmr.runtime.pose.PoseResult` (or any ob
    noise is anisotropic (monocular depth is several times noisier than the lateral position, and both
    grow with distance), root orientation and hinges through one-euro filters
    (``runtime.pose.OneEuroFilter``); optionally, feet on the floor are kept planted by a decaying
-   root shift. Parameters: :class:`KinConfig`, tuned on the validation split by ``training/tune_kin.py``
+   root shift. Orientation/hinge smoothing has its own parameters in IK mode (``ik_smooth_*``).
+   Parameters: :class:`KinConfig`, tuned on the validation split by ``training/tune_kin.py``
    and shipped as ``runtime/configs/kin.toml``.
 
 No torch here; everything is numpy.
@@ -229,6 +230,10 @@ class KinConfig:
     """Frames in the running median of the person's landmark size (scale to the humanoid)."""
     floor_weight: float = 0.3
     """Weight of "lowest sole on the floor" against the ray residuals (per unit ray weight sum)."""
+    ik_smooth_min_cutoff_hz: float = 8.0
+    """IK mode (no encoder): one-euro minimum cutoff of hinges and root orientation."""
+    ik_smooth_beta: float = 0.3
+    """IK mode: one-euro speed coefficient (1/(rad/s))."""
     smooth_min_cutoff_hz: float = 2.0
     """One-euro minimum cutoff of hinges and root orientation."""
     smooth_beta: float = 0.3
@@ -279,13 +284,13 @@ class KinConfig:
         return cfg
 
     def validate(self, where: str = "KinConfig") -> None:
-        for name in ("smooth_min_cutoff_hz", "reset_after_s", "pos_accel_std", "pos_lateral_rel", "pos_depth_rel"):
+        for name in ("smooth_min_cutoff_hz", "ik_smooth_min_cutoff_hz", "reset_after_s", "pos_accel_std", "pos_lateral_rel", "pos_depth_rel"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{where}: kin.{name} must be > 0, got {getattr(self, name)}")
         if not (0.0 <= self.contact_lock <= 1.0 and 0.0 <= self.contact_leak <= 1.0):
             raise ValueError(f"{where}: kin.contact_lock and kin.contact_leak must be in [0, 1], got "
                              f"{self.contact_lock}, {self.contact_leak}")
-        for name in ("smooth_beta", "floor_weight", "ik_prior_prev", "ik_prior_zero", "ik_damping",
+        for name in ("smooth_beta", "ik_smooth_beta", "floor_weight", "ik_prior_prev", "ik_prior_zero", "ik_damping",
                      "contact_height"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{where}: kin.{name} must be >= 0, got {getattr(self, name)}")
@@ -371,8 +376,8 @@ class KinematicEstimator:
         self._R = np.eye(3)
         self._q = np.zeros(sk.NUM_HINGES)
         self._f_pos = RootKalman(self.cfg.pos_accel_std, self.cfg.pos_lateral_rel, self.cfg.pos_depth_rel)
-        self._f_rot = OneEuroFilter(self.cfg.smooth_min_cutoff_hz, self.cfg.smooth_beta)
-        self._f_q = OneEuroFilter(self.cfg.smooth_min_cutoff_hz, self.cfg.smooth_beta)
+        self._mode: str | None = None  # "encoder" or "ik": which filter parameters are in use
+        self._set_filters("encoder")
         self._quat_prev: np.ndarray | None = None
         self._offset = np.zeros(3)  # root shift that keeps planted feet planted
         self._anchors: list[np.ndarray | None] = [None] * len(FOOT_BODIES)
@@ -465,7 +470,10 @@ class KinematicEstimator:
                                cfg.floor_weight * float(wr.sum()))
         except ValueError:
             return self._held(timestamp)
-        # smoothing (causal)
+        # smoothing (causal); the orientation/hinge filters restart when the mode changes
+        mode = "encoder" if encoder_out is not None else "ik"
+        if mode != self._mode:
+            self._set_filters(mode)
         x = self._f_pos(x, timestamp, self.T_c2w[:3, 3])
         quat = rot.mat_to_quat(R)
         if self._quat_prev is not None and float(quat @ self._quat_prev) < 0:
@@ -485,6 +493,13 @@ class KinematicEstimator:
         self._last = frame
         self._last_valid_t = timestamp
         return frame
+
+    def _set_filters(self, mode: str) -> None:
+        c = self.cfg
+        fc, beta = (c.smooth_min_cutoff_hz, c.smooth_beta) if mode == "encoder" else (c.ik_smooth_min_cutoff_hz, c.ik_smooth_beta)
+        self._f_rot = OneEuroFilter(fc, beta)
+        self._f_q = OneEuroFilter(fc, beta)
+        self._mode = mode
 
     def _plant_feet(self, body_pos: np.ndarray) -> np.ndarray:
         """Horizontal root shift (3,) that removes ``contact_lock`` of the slip of feet on the floor."""

@@ -16,7 +16,7 @@ from physhmr.training.synthetic import Noise
 def result(tmp_path_factory):
     clips = [("walk", procedural.walk(100 / 30.0).slice(0, 100)), ("wave", procedural.wave(100 / 30.0).slice(0, 100))]
     ctx = B.Context(30.0, None, None)
-    rows, ms = B.run_synthetic(clips, ["kin"], ctx, camera_seed=7, noise=Noise(enabled=False))
+    rows, ms = B.run_synthetic(clips, ["kin-ik"], ctx, camera_seed=7, noise=Noise(enabled=False))
     out = tmp_path_factory.mktemp("bq")
     summary = B.summarise(rows)
     B.write_outputs(summary, rows, out, "test")
@@ -39,7 +39,7 @@ def test_gt_row_is_zero_with_the_mocaps_own_feet(result):
 
 def test_kin_row_is_plausible_on_exact_keypoints(result):
     rows, summary, _, _ = result
-    kin = next(s for s in summary if s["method"] == "kin")
+    kin = next(s for s in summary if s["method"] == "kin-ik")
     assert kin["sr_pa100"] == 100.0
     assert 0 < kin["pa_mpjpe_own"] < 60.0  # mm, exact keypoints (60° FOV guess vs the true one)
     assert np.isfinite(kin["fs_own"]) and np.isfinite(kin["hv_own"])
@@ -50,8 +50,8 @@ def test_outputs_written(result):
     for f in ("table.md", "table.csv", "chart.png", "per_clip.csv"):
         assert (out / f).is_file() and (out / f).stat().st_size > 0
     with open(out / "table.csv") as fh:
-        assert [r["method"] for r in csv.DictReader(fh)] == ["gt", "kin"]
-    assert "| kin |" in (out / "table.md").read_text()
+        assert [r["method"] for r in csv.DictReader(fh)] == ["gt", "kin-ik"]
+    assert "| kin-ik |" in (out / "table.md").read_text()
 
 
 def test_tick_semantics_hold_drops_and_delay():

@@ -15,7 +15,7 @@ from physhmr.sim import skeleton as sk
 from physhmr.sim.rays import project_points
 
 W, H = 1280, 720
-RAW = dict(smooth_min_cutoff_hz=1000.0, pos_accel_std=1e4)  # smoothing (nearly) off
+RAW = dict(smooth_min_cutoff_hz=1000.0, ik_smooth_min_cutoff_hz=1000.0, pos_accel_std=1e4)  # smoothing (nearly) off
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +94,7 @@ def test_kin_smoothing_reduces_jitter(walk):
         acc = np.diff(bp - walk.body_pos, 2, axis=0)
         return np.linalg.norm(acc, axis=-1).mean()
 
-    assert jitter(KinConfig()) < 0.5 * jitter(KinConfig(**RAW))
+    assert jitter(KinConfig(ik_smooth_min_cutoff_hz=2.0)) < 0.5 * jitter(KinConfig(**RAW))
 
 
 def test_kin_holds_when_lost_and_restarts(walk):

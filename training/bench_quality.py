@@ -85,7 +85,7 @@ def kin_method(ctx: Context, use_encoder: bool = False) -> Callable:
         from physhmr.runtime.encoder import CausalEncoder
 
         if ctx.encoder_path is None or not (Path(ctx.encoder_path) / "encoder.onnx").is_file():
-            raise FileNotFoundError(f"kin-enc needs an encoder bundle: {ctx.encoder_path}/encoder.onnx not found")
+            raise FileNotFoundError(f"kin needs an encoder bundle: {ctx.encoder_path}/encoder.onnx not found")
         enc = CausalEncoder(ctx.encoder_path)
 
     def run(stream) -> np.ndarray:
@@ -106,8 +106,8 @@ def kin_method(ctx: Context, use_encoder: bool = False) -> Callable:
 
 
 METHODS: dict[str, Callable[[Context], Callable]] = {
-    "kin": lambda ctx: kin_method(ctx, False),
-    "kin-enc": lambda ctx: kin_method(ctx, True),
+    "kin": lambda ctx: kin_method(ctx, True),  # the paper's Kin: encoder pose + root orientation, rays
+    "kin-ik": lambda ctx: kin_method(ctx, False),  # the fallback without an encoder: IK of world landmarks
 }
 """Method registry: issue 6 adds ``track`` and ``v2a`` here."""
 
@@ -269,7 +269,7 @@ def run_video(video: Path, out: Path, ctx: Context, hfov: float = 60.0, use_enco
             reproj.append(M.reprojection_error(px, r.landmarks_px[sk.SITE_BLAZEPOSE], r.confidence[sk.SITE_BLAZEPOSE]))
     joints = np.array(joints)
     res = {"video": video.name, "frames": len(results), "found": int(sum(r.found for r in results)),
-           "method": "kin-enc" if enc is not None else "kin", "reprojection_px": float(np.nanmean(reproj)),
+           "method": "kin" if enc is not None else "kin-ik", "reprojection_px": float(np.nanmean(reproj)),
            **M.plausibility(joints, 30.0), "camera": cam.pose.describe()}
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "table.csv", "w", newline="") as f:
@@ -311,9 +311,9 @@ def _run_cli(args) -> int:
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise SystemExit(f"unknown method(s) {unknown}; known: {sorted(METHODS)}")
-    if "kin-enc" in methods and ctx.encoder_path is None:
-        print(f"note: no encoder at {enc}; dropping kin-enc")
-        methods.remove("kin-enc")
+    if "kin" in methods and ctx.encoder_path is None:
+        print(f"note: no encoder at {enc}; dropping kin (kin-ik remains)")
+        methods.remove("kin")
     lib = Path(args.library)
     if not lib.is_absolute():
         lib = REPO_ROOT / lib
@@ -335,7 +335,7 @@ def register(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks")
     bs = b.add_subparsers(dest="bench_what", required=True, metavar="WHAT")
     q = bs.add_parser("quality", help="motion-quality benchmark (Table 1) or a real video without ground truth")
-    q.add_argument("--methods", default="kin,kin-enc", help=f"comma list of {sorted(METHODS)} (gt is always in)")
+    q.add_argument("--methods", default="kin,kin-ik", help=f"comma list of {sorted(METHODS)} (gt is always in)")
     q.add_argument("--library", default="data/bandai_lib.npz")
     q.add_argument("--split-file", default=None, help="default: $PHYSHMR_SHARED/mocap/bandai-namco/test_split.txt")
     q.add_argument("--clip-len", type=int, default=100)

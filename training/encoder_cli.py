@@ -91,8 +91,13 @@ def _tune_kin(args) -> int:
     rng = __import__("numpy").random.default_rng(0)
     clips = [clips[i] for i in sorted(rng.choice(len(clips), min(args.clips, len(clips)), replace=False))]
     base = KinConfig.from_toml(DEFAULT_CONFIG_PATH) if DEFAULT_CONFIG_PATH.is_file() and not args.from_defaults else KinConfig()
-    cfg, start, best = tune(clips, base, sweeps=args.sweeps)
-    out = write_config(cfg, Path(args.out), f"objective MPJPE + WA-MPJPE + 2 FS on {len(clips)} validation clips: "
+    enc = Path(args.encoder) if args.encoder else None
+    if args.encoder_mode:
+        enc = enc or REPO_ROOT / "policies" / "encoder"
+        if not (enc / "encoder.onnx").is_file():
+            raise SystemExit(f"tune-kin --encoder-mode: no encoder at {enc}")
+    cfg, start, best = tune(clips, base, sweeps=args.sweeps, use_encoder=args.encoder_mode, encoder_path=enc)
+    out = write_config(cfg, Path(args.out), f"{'encoder' if args.encoder_mode else 'IK'} mode tuned last; objective MPJPE + WA-MPJPE + 2 FS on {len(clips)} validation clips: "
                        f"{start:.1f} -> {best:.1f}")
     print(f"wrote {out} (objective {start:.1f} -> {best:.1f})")
     return 0
@@ -125,5 +130,7 @@ def register(sub) -> None:
     k.add_argument("--clips", type=int, default=16)
     k.add_argument("--sweeps", type=int, default=2)
     k.add_argument("--from-defaults", action="store_true")
+    k.add_argument("--encoder-mode", action="store_true", help="tune Kin with the encoder's outputs (the runtime's default path)")
+    k.add_argument("--encoder", default=None, help="encoder bundle (default policies/encoder)")
     k.add_argument("--out", default=str(REPO_ROOT / "runtime/configs/kin.toml"))
     k.set_defaults(func=_tune_kin)

@@ -29,6 +29,8 @@ GRID = {
     "smooth_min_cutoff_hz": [1.0, 2.0, 4.0, 8.0],
     "smooth_beta": [0.0, 0.3, 1.0],
 }
+# the orientation/hinge smoothing of IK mode has its own fields
+IK_NAMES = {"smooth_min_cutoff_hz": "ik_smooth_min_cutoff_hz", "smooth_beta": "ik_smooth_beta"}
 
 
 def objective(cfg: KinConfig, streams, clips, use_encoder: bool = False, encoder_path=None) -> float:
@@ -49,8 +51,10 @@ def tune(clips, base: KinConfig | None = None, sweeps: int = 2, say=print, **kw)
     cfg = dataclasses.replace(base or KinConfig())
     best = start = objective(cfg, streams, clips, **kw)
     say(f"start objective {start:.1f}")
+    use_encoder = kw.get("use_encoder", False)
     for s in range(sweeps):
         for name, values in GRID.items():
+            name = name if use_encoder else IK_NAMES.get(name, name)
             for v in values:
                 if v == getattr(cfg, name):
                     continue
