@@ -367,3 +367,38 @@ def export_bundle(trainer_or_ckpt, out: str | Path, metrics: dict | None = None)
                           "data": {"name": "Bandai-Namco Research Motion dataset (retargeted)", "licence": "CC BY-NC 4.0"},
                           "metrics": metrics or {}})
     return out
+
+
+def last_val_metrics(log: str | Path) -> dict[str, float]:
+    """The last row's ``val/*`` values of a training log (empty when there is no log)."""
+    log = Path(log)
+    if not log.is_file():
+        return {}
+    rows = list(csv.DictReader(open(log, newline="")))
+    return {k: float(v) for k, v in rows[-1].items() if k.startswith("val/")} if rows else {}
+
+
+def plot_log(log: str | Path, out: str | Path) -> Path:
+    """Loss and validation rotation errors against steps (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(log, newline="")))
+    if not rows:
+        raise ValueError(f"{log}: empty training log")
+    step = [float(r["step"]) for r in rows]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.6))
+    for k in ("loss", "loss/root_next", "loss/root", "loss/local"):
+        ax[0].semilogy(step, [float(r[k]) for r in rows], label=k)
+    ax[0].set_xlabel("step"), ax[0].legend(), ax[0].set_title("training loss (6-D MSE)")
+    for k in ("val/root_next_deg", "val/root_deg", "val/local_deg"):
+        ax[1].plot(step, [float(r[k]) for r in rows], label=k)
+    ax[1].set_xlabel("step"), ax[1].set_ylabel("degrees"), ax[1].legend(), ax[1].set_title("validation rotation error")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

@@ -36,10 +36,14 @@ def _train(args) -> int:
 
 
 def _export(args) -> int:
-    from .encoder import export_bundle
+    from .encoder import export_bundle, last_val_metrics, plot_log
 
-    out = export_bundle(Path(args.checkpoint), args.out)
+    ck = Path(args.checkpoint)
+    log = ck.parent / "log.csv"
+    out = export_bundle(ck, args.out, metrics=last_val_metrics(log))
     print(f"exported {out}")
+    if args.png and log.is_file():
+        print(f"wrote {plot_log(log, args.png)}")
     return 0
 
 
@@ -115,6 +119,7 @@ def register(sub) -> None:
     x = es.add_parser("export", help="export a checkpoint to an encoder bundle")
     x.add_argument("--checkpoint", default="runs/encoder/checkpoint.pt")
     x.add_argument("--out", default="policies/encoder")
+    x.add_argument("--png", default="docs/figures/encoder_training.png", help="training-curve PNG ('' for none)")
     x.set_defaults(func=_export)
     n = es.add_parser("noise-model", help="measure BlazePose on real video, fit the noise model, plot real vs synthetic")
     n.add_argument("--video", default=None)
