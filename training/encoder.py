@@ -213,10 +213,13 @@ class EncoderTrainer:
         self.step = 0
         self.best_val = math.inf
         self.rng = np.random.default_rng(cfg.data_seed + 7)
-        if resume and self.ckpt_path.is_file():
-            ck = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
+        src = self.ckpt_path if self.ckpt_path.is_file() else REPO_ROOT / "policies" / "encoder" / "checkpoint.pt"
+        if resume and src.is_file():  # the run's own checkpoint, else the committed bundle's
+            ck = torch.load(src, map_location="cpu", weights_only=False)
+            print(f"resuming from {src} (step {ck['step']})")
             self.model.load_state_dict(ck["model"])
-            self.opt.load_state_dict(ck["opt"])
+            if ck.get("opt"):
+                self.opt.load_state_dict(ck["opt"])
             self.step, self.best_val = ck["step"], ck.get("best_val", math.inf)
             self.rng = np.random.default_rng(cfg.data_seed + 7 + self.step)
 
