@@ -226,6 +226,11 @@ class KinConfig:
     """Weight pulling hinges to the zero pose (resolves unobserved twists)."""
     ik_damping: float = 1e-3
     """Levenberg damping."""
+    encoder_ik_iterations: int = 0
+    """Encoder mode: Gauss-Newton steps refining the encoder's pose on the frame's world landmarks
+    (0: the encoder's pose as is, the paper's Kin)."""
+    encoder_ik_prior: float = 3e-3
+    """Encoder mode refinement: weight (m^2 per rad^2) keeping hinges near the encoder's."""
     size_window: int = 30
     """Frames in the running median of the person's landmark size (scale to the humanoid)."""
     floor_weight: float = 0.3
@@ -294,6 +299,8 @@ class KinConfig:
                      "contact_height"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{where}: kin.{name} must be >= 0, got {getattr(self, name)}")
+        if self.encoder_ik_iterations < 0 or self.encoder_ik_prior < 0:
+            raise ValueError(f"{where}: kin.encoder_ik_iterations and kin.encoder_ik_prior must be >= 0")
         if self.ik_iterations < 1 or self.ik_first_iterations < 1 or self.size_window < 1:
             raise ValueError(f"{where}: kin iteration counts and size_window must be >= 1")
         if not 2 <= self.min_sites <= NUM_SITES:
@@ -339,6 +346,10 @@ class EncoderPose:
     local_rot: np.ndarray  # (23, 6) local joint rotations, 6-D
 
 
+_TORSO = np.array([sk.SITE_INDEX[n] for n in ("left_hip", "right_hip", "left_shoulder", "right_shoulder",
+                                               "left_ear", "right_ear", "nose")])
+
+
 def _standing_template() -> np.ndarray:
     pos, R, _, sp = fk_sites(np.array([[0.0, 0.0, sk.standing_height()]]), np.eye(3)[None],
                              np.zeros((1, sk.NUM_HINGES)))
@@ -365,6 +376,8 @@ class KinematicEstimator:
         self.R_c2w = T[:3, :3]
         self._template = _standing_template()
         self._template_size = _site_size(self._template)
+        self._hip_mid = 0.5 * (self._template[sk.SITE_INDEX["left_hip"]] + self._template[sk.SITE_INDEX["right_hip"]])
+        self._pelvis_rel = np.array([0.0, 0.0, sk.standing_height()]) - self._hip_mid
         self.reset()
 
     def reset(self) -> None:
@@ -426,12 +439,10 @@ class KinematicEstimator:
             return self._held(timestamp)
         fresh = self._last_valid_t is None
 
+        fit = math.nan
         if encoder_out is not None:
             R, q = self._from_encoder(encoder_out)
-            pos, Rb, _, sp = fk_sites(np.zeros((1, 3)), R[None], q[None])
-            rel_sites = sp[0]
-            fit = math.nan
-        else:
+        if encoder_out is None or cfg.encoder_ik_iterations > 0:
             # world landmarks -> world axes, humanoid size
             size = _site_size(world, w > 0)
             if math.isfinite(size) and size > 1e-3:
@@ -439,27 +450,30 @@ class KinematicEstimator:
                 self._sizes = self._sizes[-cfg.size_window:]
             scale = self._template_size / float(np.median(self._sizes)) if self._sizes else 1.0
             target = (world @ self.R_c2w.T) * scale
-            if fresh:
-                tmpl = self._template - 0.5 * (self._template[sk.SITE_INDEX["left_hip"]] +
-                                               self._template[sk.SITE_INDEX["right_hip"]])
-                torso = np.array([sk.SITE_INDEX[n] for n in ("left_hip", "right_hip", "left_shoulder",
-                                                              "right_shoulder", "left_ear", "right_ear", "nose")])
-                R0 = _kabsch(tmpl[torso], target[torso], np.maximum(w[torso], 1e-3))
-                self._R = R0
-                self._q = np.zeros(sk.NUM_HINGES)
-                pelvis_rel = np.array([0.0, 0.0, sk.standing_height()]) - 0.5 * (
-                    self._template[sk.SITE_INDEX["left_hip"]] + self._template[sk.SITE_INDEX["right_hip"]])
-                self._rp = R0 @ pelvis_rel
-                iters = cfg.ik_first_iterations
+            if encoder_out is not None:  # refine the encoder's pose on this frame's landmarks
+                rp0 = self._rp if not fresh else R @ self._pelvis_rel
+                rp, R, q, rms = ik_sites(target[None], w[None], rp0[None], R[None], q[None], q[None],
+                                         iterations=cfg.encoder_ik_iterations, prior_prev=cfg.encoder_ik_prior,
+                                         prior_zero=0.0, damping=cfg.ik_damping)
+                self._rp, self._R, self._q = rp[0], R[0], q[0]
+                R, q, fit = R[0], q[0], float(rms[0])
             else:
-                iters = cfg.ik_iterations
-            rp, R, q, rms = ik_sites(target[None], w[None], self._rp[None], self._R[None], self._q[None],
-                                     self._q[None], iterations=iters, prior_prev=0.0 if fresh else cfg.ik_prior_prev,
-                                     prior_zero=cfg.ik_prior_zero, damping=cfg.ik_damping)
-            self._rp, self._R, self._q = rp[0], R[0], q[0]
-            R, q, fit = R[0], q[0], float(rms[0])
-            pos, Rb, _, sp = fk_sites(np.zeros((1, 3)), R[None], q[None])
-            rel_sites = sp[0]
+                if fresh:
+                    tmpl = self._template - self._hip_mid
+                    R0 = _kabsch(tmpl[_TORSO], target[_TORSO], np.maximum(w[_TORSO], 1e-3))
+                    self._R = R0
+                    self._q = np.zeros(sk.NUM_HINGES)
+                    self._rp = R0 @ self._pelvis_rel
+                    iters = cfg.ik_first_iterations
+                else:
+                    iters = cfg.ik_iterations
+                rp, R, q, rms = ik_sites(target[None], w[None], self._rp[None], self._R[None], self._q[None],
+                                         self._q[None], iterations=iters, prior_prev=0.0 if fresh else cfg.ik_prior_prev,
+                                         prior_zero=cfg.ik_prior_zero, damping=cfg.ik_damping)
+                self._rp, self._R, self._q = rp[0], R[0], q[0]
+                R, q, fit = R[0], q[0], float(rms[0])
+        pos, Rb, _, sp = fk_sites(np.zeros((1, 3)), R[None], q[None])
+        rel_sites = sp[0]
 
         # root position from the rays of the 12 ray sites (+ floor)
         ray = sk.RAY_SITE_INDEX

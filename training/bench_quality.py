@@ -77,7 +77,10 @@ def _tick_output(per_frame: list[np.ndarray | None], received: np.ndarray, delay
     return out
 
 
-def kin_method(ctx: Context, use_encoder: bool = False) -> Callable:
+def kin_method(ctx: Context, use_encoder: bool = False, refine: bool = True) -> Callable:
+    """Kin as the runtime runs it; ``refine=False`` turns off the IK refinement of the encoder's pose."""
+    import dataclasses
+
     from physhmr.runtime.kin import KinematicEstimator, default_config
 
     enc = None
@@ -89,7 +92,10 @@ def kin_method(ctx: Context, use_encoder: bool = False) -> Callable:
         enc = CausalEncoder(ctx.encoder_path)
 
     def run(stream) -> np.ndarray:
-        kin = KinematicEstimator(_camera(stream), ctx.kin_config or default_config())
+        cfg = ctx.kin_config or default_config()
+        if not refine:
+            cfg = dataclasses.replace(cfg, encoder_ik_iterations=0)
+        kin = KinematicEstimator(_camera(stream), cfg)
         if enc is not None:
             enc.reset()
         frames: list[np.ndarray | None] = []
@@ -106,7 +112,8 @@ def kin_method(ctx: Context, use_encoder: bool = False) -> Callable:
 
 
 METHODS: dict[str, Callable[[Context], Callable]] = {
-    "kin": lambda ctx: kin_method(ctx, True),  # the paper's Kin: encoder pose + root orientation, rays
+    "kin": lambda ctx: kin_method(ctx, True),  # the runtime's Kin: encoder pose refined on the landmarks, rays
+    "kin-enc": lambda ctx: kin_method(ctx, True, refine=False),  # the paper's Kin: the encoder's pose as is
     "kin-ik": lambda ctx: kin_method(ctx, False),  # the fallback without an encoder: IK of world landmarks
 }
 """Method registry: issue 6 adds ``track`` and ``v2a`` here."""
@@ -311,9 +318,11 @@ def _run_cli(args) -> int:
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise SystemExit(f"unknown method(s) {unknown}; known: {sorted(METHODS)}")
-    if "kin" in methods and ctx.encoder_path is None:
-        print(f"note: no encoder at {enc}; dropping kin (kin-ik remains)")
-        methods.remove("kin")
+    if ctx.encoder_path is None:
+        for m in ("kin", "kin-enc"):
+            if m in methods:
+                print(f"note: no encoder at {enc}; dropping {m}")
+                methods.remove(m)
     lib = Path(args.library)
     if not lib.is_absolute():
         lib = REPO_ROOT / lib
@@ -335,7 +344,7 @@ def register(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks")
     bs = b.add_subparsers(dest="bench_what", required=True, metavar="WHAT")
     q = bs.add_parser("quality", help="motion-quality benchmark (Table 1) or a real video without ground truth")
-    q.add_argument("--methods", default="kin,kin-ik", help=f"comma list of {sorted(METHODS)} (gt is always in)")
+    q.add_argument("--methods", default="kin,kin-enc,kin-ik", help=f"comma list of {sorted(METHODS)} (gt is always in)")
     q.add_argument("--library", default="data/bandai_lib.npz")
     q.add_argument("--split-file", default=None, help="default: $PHYSHMR_SHARED/mocap/bandai-namco/test_split.txt")
     q.add_argument("--clip-len", type=int, default=100)
