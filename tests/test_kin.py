@@ -139,3 +139,25 @@ def test_kin_config_errors(tmp_path):
         KinConfig.from_toml(p)
     with pytest.raises(ValueError, match="T_hat_c2w"):
         KinematicEstimator(SimpleNamespace(K=np.eye(3), T_hat_c2w=np.eye(3)))
+
+
+def test_kin_refines_a_noisy_encoder_pose_on_the_landmarks(walk):
+    cam = _camera(walk)
+    R_w2c = cam.T_hat_c2w[:3, :3].T
+    rng = np.random.default_rng(4)
+    poses = _poses(walk, cam)
+    bias = rot.axis_angle_to_quat(rng.normal(0, 0.15, (23, 3)))  # a 0.15 rad error on every joint
+
+    def run(iters):
+        kin = KinematicEstimator(cam, KinConfig(**RAW, encoder_ik_iterations=iters))
+        err = []
+        for t, p in enumerate(poses):
+            root_cam = R_w2c @ rot.quat_to_mat(walk.root_quat[t])
+            enc = EncoderPose(rot.quat_to_6d(rot.mat_to_quat(root_cam)),
+                              rot.quat_to_6d(rot.quat_mul(walk.local_quat[t], bias)))
+            f = kin.update(p, t / 30.0, encoder_out=enc)
+            err.append(np.linalg.norm(f.site_pos - walk.site_pos[t], axis=-1).mean())
+        return 1000 * np.mean(err)
+
+    raw, refined = run(0), run(3)
+    assert refined < 0.6 * raw, (raw, refined)
