@@ -30,7 +30,7 @@ def bank():
 def _cfg(tmp, **run):
     return load_config(overrides={"env": {"num_envs": 8}, "ppo": {"horizon": 8, "critic_warmup_iters": 1,
                                   "actor_hidden": [64, 32], "critic_hidden": [64, 32]},
-                                  "run": {"out_dir": str(tmp), "total_steps": 10 ** 9, **run}})
+                                  "run": {"out_dir": str(tmp), "total_steps": 10 ** 9, "seed_checkpoint": "", **run}})
 
 
 def test_env_shapes_rsi_and_zero_residual_tracks(bank):
@@ -75,6 +75,16 @@ def test_runner_checkpoint_resume_and_export(bank, tmp_path):
     r2.train()
     assert r2.iteration == 5
     assert len(r2.log_path.read_text().splitlines()) == 6
+
+    # a fresh clone resumes from the committed checkpoint (+ its log) when out_dir has none
+    import shutil
+    seed = tmp_path / "committed"
+    seed.mkdir()
+    shutil.copy2(r2.checkpoint_path, seed / "checkpoint.pt")
+    shutil.copy2(r2.log_path, seed / "train_log.csv")
+    r3 = TeacherRunner(_cfg(tmp_path / "fresh", seed_checkpoint=str(seed / "checkpoint.pt")), bank=bank,
+                       resume=True, quiet=True)
+    assert r3.iteration == 5 and len(r3.log_path.read_text().splitlines()) == 6
 
     from physhmr.policies.bundle import load_bundle
     from physhmr.training.export import export_teacher_bundle, onnx_parity

@@ -111,6 +111,9 @@ class RunConfig:
     """If non-empty, only clips whose content starts with one of these prefixes are used."""
     max_clips: int = 0
     """If > 0, use at most this many clips (smoke tests)."""
+    seed_checkpoint: str = "policies/teacher/checkpoint.pt"
+    """With --resume and no checkpoint in out_dir: continue from this committed checkpoint (and its
+    train_log.csv beside it), so a fresh clone picks the run up where the last session left it."""
     max_iters: int = 0
     """If > 0, stop after this many iterations in this invocation."""
     max_minutes: float = 0.0

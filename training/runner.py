@@ -134,6 +134,16 @@ class TeacherRunner:
         self.steps = 0
         self.wall = 0.0
         self.recent: list[tuple[int, bool]] = []
+        seed = resolve(cfg.run.seed_checkpoint) if cfg.run.seed_checkpoint else None
+        if resume and not self.checkpoint_path.is_file() and seed is not None and seed.is_file() and self.rank == 0:
+            import shutil
+            shutil.copy2(seed, self.checkpoint_path)
+            if (seed.parent / "train_log.csv").is_file() and not self.log_path.is_file():
+                shutil.copy2(seed.parent / "train_log.csv", self.log_path)
+            if not quiet:
+                print(f"resuming from the committed checkpoint {seed}")
+        if resume and dist.is_available() and dist.is_initialized():
+            dist.barrier()
         if resume and self.checkpoint_path.is_file():
             self.load_checkpoint()
         elif resume and self.rank == 0 and not quiet:
