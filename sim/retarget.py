@@ -291,7 +291,7 @@ class RefineOptions:
     iterations: int = 10
     prior: float = 3e-3          # weight of (hinge - rotation transfer)^2, m^2 per rad^2
     root_prior: float = 1e-3     # weight of the root rotation change, m^2 per rad^2
-    limit_weight: float = 0.01   # weight of squared limit violations, m^2 per rad^2
+    limit_weight: float = 0.3    # weight of squared limit violations, m^2 per rad^2
     damping: float = 1e-4        # initial Levenberg damping
     smooth: float = 0.03         # arm joints: weight of |q - mean of its neighbours|^2, m^2 per rad^2
     smooth_base: float = 0.003   # the same weight for the other joints

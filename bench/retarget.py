@@ -1,0 +1,176 @@
+"""Retargeting report over the shared Bandai-Namco clips -> a markdown section of docs/motion.md.
+
+    python bench/retarget.py                       # all clips under $PHYSHMR_SHARED/mocap/bandai-namco
+    python bench/retarget.py --every 10            # every 10th clip (quick look)
+    python bench/retarget.py --out-lib /work/data/bandai_lib.npz   # also save the library it built
+
+For every clip: the joint position error of the retargeted humanoid against the uniformly scaled
+source joints (after the rotation transfer and after the position refinement), the largest
+per-frame hinge jump, limit violations, and foot contact figures of the reference motion itself
+(DESIGN.md's FS: a foot joint is in contact when < 5 cm above the floor and moving < 1 cm/frame;
+penetration = how far the lowest sole point goes below z = 0) for both the retargeted clip and
+the source mocap (source heights measured from the floor, its joints scaled like the humanoid).
+The tables replace the text between the ``<!-- retarget-report -->`` markers in docs/motion.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from physhmr.sim import skeleton as sk
+from physhmr.sim.motion import MotionLibrary
+from physhmr.sim.retarget import RetargetResult, foot_metrics, import_many, load_map
+
+REPO = Path(__file__).resolve().parents[1]
+BEGIN, END = "<!-- retarget-report -->", "<!-- /retarget-report -->"
+
+
+@dataclass
+class ClipRow:
+    name: str
+    group: str
+    frames: int
+    err_mean: float        # m, after refinement
+    err_max: float
+    err0_mean: float       # m, rotation transfer only
+    per_body: np.ndarray   # (K,) mean error per position-mapped body
+    jump: float            # rad, largest per-frame hinge change
+    limit_frac: float      # fraction of frames with any hinge > 1 deg outside its limits
+    fs_ref: float          # mm/frame, retargeted clip
+    pen_ref: float         # mm, deepest sole below the floor
+    fs_src: float          # mm/frame, source mocap (scaled)
+    contact_src: float
+
+
+def source_foot_sliding(res: RetargetResult, bodies=("L_Ankle", "L_Toe", "R_Ankle", "R_Toe"),
+                        height: float = 0.05, speed: float = 0.01) -> tuple[float, float]:
+    """FS of the (scaled, height-offset) source joints mapped to our feet: (mm/frame, contact fraction).
+
+    Source joints sit above the sole (Bandai's ankle joint ~11 cm in stance), so a joint's height
+    is measured above its own lowest position in the clip."""
+    slides, n, c_total = [], 0, 0
+    for b in bodies:
+        if b not in res.error_bodies:
+            continue
+        p = res.target_positions[:, res.error_bodies.index(b)]
+        if p.shape[0] < 2:
+            continue
+        z = p[1:, 2] - p[:, 2].min()
+        step = np.linalg.norm(np.diff(p, axis=0), axis=-1)
+        c = (z < height) & (step < speed)
+        slides.append(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=-1)[c])
+        n += c.size
+        c_total += int(c.sum())
+    s = np.concatenate(slides) if slides else np.zeros(0)
+    return (float(s.mean() * 1000) if s.size else 0.0), c_total / max(n, 1)
+
+
+def clip_row(res: RetargetResult) -> ClipRow:
+    c = res.clip
+    meta = c.meta
+    group = f"{meta.get('dataset', '?')} {meta.get('content', '?')}"
+    fm = foot_metrics(c)
+    fs_src, contact_src = source_foot_sliding(res)
+    lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
+    out = np.maximum(c.hinges - hi, lo - c.hinges).max(axis=1) > np.deg2rad(1.0)
+    jump = float(np.abs(np.diff(c.hinges, axis=0)).max()) if c.num_frames > 1 else 0.0
+    return ClipRow(c.name, group, c.num_frames, float(res.error_refined.mean()), float(res.error_refined.max()),
+                   float(res.error_transfer.mean()), res.error_refined.mean(axis=0), jump, float(out.mean()),
+                   fm.sliding_mm_per_frame, fm.max_penetration_mm, fs_src, contact_src)
+
+
+def _wavg(rows, key):
+    w = np.array([r.frames for r in rows], dtype=float)
+    return float(np.sum(w * np.array([getattr(r, key) for r in rows])) / w.sum())
+
+
+def markdown(rows: list[ClipRow], bodies: tuple[str, ...], seconds: float, n_files: int, failures) -> str:
+    lines = []
+    frames = sum(r.frames for r in rows)
+    lines.append(f"{len(rows)} of {n_files} clips ({frames} frames at 30 fps) retargeted in {seconds:.0f} s on this "
+                 f"2-core machine ({seconds / max(len(rows), 1):.2f} s a clip); {len(failures)} file(s) failed.")
+    lines.append("")
+    lines.append("Errors are frame-weighted means over clips; \"max\" is the largest over all frames and joints. "
+                 "FS in mm/frame, penetration in mm.")
+    lines.append("")
+    lines.append("| group | clips | frames | joint err mean (cm) | joint err max (cm) | rotation transfer only, mean (cm) "
+                 "| max hinge jump (rad) | frames outside limits | FS reference | FS source | max penetration |")
+    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    groups = defaultdict(list)
+    for r in rows:
+        groups[r.group].append(r)
+
+    def row(label, rs):
+        return (f"| {label} | {len(rs)} | {sum(r.frames for r in rs)} | {_wavg(rs, 'err_mean') * 100:.2f} | "
+                f"{max(r.err_max for r in rs) * 100:.1f} | {_wavg(rs, 'err0_mean') * 100:.2f} | "
+                f"{max(r.jump for r in rs):.2f} | {_wavg(rs, 'limit_frac') * 100:.1f} % | {_wavg(rs, 'fs_ref'):.2f} | "
+                f"{_wavg(rs, 'fs_src'):.2f} | {max(r.pen_ref for r in rs):.1f} |")
+
+    for g in sorted(groups):
+        lines.append(row(g, groups[g]))
+    lines.append(row("**all**", rows))
+    lines.append("")
+    lines.append("Mean error per joint (cm, all clips):")
+    lines.append("")
+    per = np.sum([r.per_body * r.frames for r in rows], axis=0) / frames
+    lines.append("| " + " | ".join(bodies) + " |")
+    lines.append("|" + "---:|" * len(bodies))
+    lines.append("| " + " | ".join(f"{v * 100:.1f}" for v in per) + " |")
+    worst = sorted(rows, key=lambda r: -r.err_mean)[:5]
+    lines.append("")
+    lines.append("Worst clips by mean error: " + ", ".join(f"{r.name} ({r.err_mean * 100:.1f} cm)" for r in worst) + ".")
+    jumps = sorted(rows, key=lambda r: -r.jump)[:5]
+    lines.append("Largest hinge jumps: " + ", ".join(f"{r.name} ({r.jump:.2f} rad)" for r in jumps) + ".")
+    for path, msg in failures:
+        lines.append(f"- failed: `{Path(path).name}`: {msg}")
+    return "\n".join(lines)
+
+
+def write_section(doc: Path, text: str) -> None:
+    body = doc.read_text() if doc.exists() else f"# Motions\n\n{BEGIN}\n{END}\n"
+    if BEGIN not in body or END not in body:
+        body = body.rstrip() + f"\n\n## Retargeting report\n\n{BEGIN}\n{END}\n"
+    a, b = body.index(BEGIN) + len(BEGIN), body.index(END)
+    doc.write_text(body[:a] + "\n" + text + "\n" + body[b:])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    shared = Path(os.environ.get("PHYSHMR_SHARED", REPO / ".." / "shared"))
+    ap.add_argument("--data", default=str(shared / "mocap" / "bandai-namco"), help="folder with the BVH files")
+    ap.add_argument("--map", default=None, help="joint map TOML (default: the Bandai map)")
+    ap.add_argument("--every", type=int, default=1, help="use every n-th file (sorted)")
+    ap.add_argument("--out-lib", default=None, help="also save the retargeted clips as a MotionLibrary npz")
+    ap.add_argument("--doc", default=str(REPO / "docs" / "motion.md"), help="markdown file to update")
+    args = ap.parse_args(argv)
+    data = Path(args.data)
+    paths = sorted(data.rglob("*.bvh"))[::args.every]
+    if not paths:
+        print(f"no BVH files under {data} (set PHYSHMR_SHARED or --data)", file=sys.stderr)
+        return 1
+    t0 = time.perf_counter()
+    rep = import_many(paths, load_map(args.map))
+    seconds = time.perf_counter() - t0
+    if not rep.results:
+        print("nothing imported", file=sys.stderr)
+        return 1
+    rows = [clip_row(r) for r in rep.results]
+    text = markdown(rows, rep.results[0].error_bodies, seconds, len(paths), rep.failures)
+    write_section(Path(args.doc), text)
+    print(text)
+    if args.out_lib:
+        MotionLibrary(r.clip for r in rep.results).save(args.out_lib)
+        print(f"wrote {args.out_lib}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
