@@ -7,9 +7,10 @@
 For every clip: the joint position error of the retargeted humanoid against the uniformly scaled
 source joints (after the rotation transfer and after the position refinement), the largest
 per-frame hinge jump, limit violations, and foot contact figures of the reference motion itself
-(DESIGN.md's FS: a foot joint is in contact when < 5 cm above the floor and moving < 1 cm/frame;
-penetration = how far the lowest sole point goes below z = 0) for both the retargeted clip and
-the source mocap (source heights measured from the floor, its joints scaled like the humanoid).
+(DESIGN.md's FS through ``sim.metrics``: a foot joint is in contact when < 5 cm above the floor
+and moving < 1 cm/frame; FS = its mean horizontal displacement on those frames) for both the
+retargeted clip and the source mocap (its joints scaled and height-offset like the humanoid), and
+penetration = how far the lowest sole point goes below z = 0.
 The tables replace the text between the ``<!-- retarget-report -->`` markers in docs/motion.md.
 """
 
@@ -27,7 +28,7 @@ import numpy as np
 
 from physhmr.sim import skeleton as sk
 from physhmr.sim.motion import MotionLibrary
-from physhmr.sim.retarget import RetargetResult, foot_metrics, import_many, load_map
+from physhmr.sim.retarget import FOOT_JOINTS, RetargetResult, foot_metrics, import_many, load_map
 
 REPO = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- retarget-report -->", "<!-- /retarget-report -->"
@@ -50,27 +51,17 @@ class ClipRow:
     contact_src: float
 
 
-def source_foot_sliding(res: RetargetResult, bodies=("L_Ankle", "L_Toe", "R_Ankle", "R_Toe"),
-                        height: float = 0.05, speed: float = 0.01) -> tuple[float, float]:
-    """FS of the (scaled, height-offset) source joints mapped to our feet: (mm/frame, contact fraction).
+def source_foot_sliding(res: RetargetResult) -> tuple[float, float]:
+    """DESIGN.md FS of the source mocap's own foot joints (scaled, height offset applied, mapped to
+    our L/R ankle and toe): (mm/frame, contact fraction).  Bandai's ankle joint stands ~11 cm above
+    the floor, so its ankles rarely count as in contact; its toes (~4 cm) do."""
+    from physhmr.sim.metrics import contact_mask, foot_sliding
 
-    Source joints sit above the sole (Bandai's ankle joint ~11 cm in stance), so a joint's height
-    is measured above its own lowest position in the clip."""
-    slides, n, c_total = [], 0, 0
-    for b in bodies:
-        if b not in res.error_bodies:
-            continue
-        p = res.target_positions[:, res.error_bodies.index(b)]
-        if p.shape[0] < 2:
-            continue
-        z = p[1:, 2] - p[:, 2].min()
-        step = np.linalg.norm(np.diff(p, axis=0), axis=-1)
-        c = (z < height) & (step < speed)
-        slides.append(np.linalg.norm(np.diff(p[:, :2], axis=0), axis=-1)[c])
-        n += c.size
-        c_total += int(c.sum())
-    s = np.concatenate(slides) if slides else np.zeros(0)
-    return (float(s.mean() * 1000) if s.size else 0.0), c_total / max(n, 1)
+    idx = [res.error_bodies.index(b) for b in FOOT_JOINTS if b in res.error_bodies]
+    feet = res.target_positions[:, idx]
+    contact = contact_mask(feet)
+    fs = foot_sliding(feet, contact) if feet.shape[0] > 1 else 0.0
+    return float(fs), float(contact.mean())
 
 
 def clip_row(res: RetargetResult) -> ClipRow:

@@ -63,9 +63,16 @@ def _import(args: argparse.Namespace) -> int:
     if not paths:
         raise _cli_error("no BVH files to import")
     try:
-        jmap = load_map(args.map)
+        if args.map == "identity":  # our own skeleton, written in the given convention
+            from physhmr.sim.retarget import JointMap
+            jmap = JointMap.identity(up=args.up or "y", units=args.units or "cm")
+        else:
+            jmap = load_map(args.map)
     except RetargetError as exc:
         raise _cli_error(str(exc)) from None
+    if args.units or args.up:
+        import dataclasses
+        jmap = dataclasses.replace(jmap, units=args.units or jmap.units, up=args.up or jmap.up)
     refine = None if args.no_refine else RefineOptions(iterations=args.iterations)
     rep = import_many(paths, jmap, refine=refine, fps=args.fps, progress=not args.quiet)
     for path, msg in rep.failures:
@@ -197,6 +204,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     i.add_argument("inputs", nargs="+", help="BVH files and/or folders (searched recursively)")
     i.add_argument("--map", default=None, help="joint map TOML (default: the shipped Bandai-Namco map; 'identity' for BVH of our own skeleton)")
     i.add_argument("--out", required=True, help="output library .npz")
+    i.add_argument("--units", choices=("cm", "m", "mm", "inch", "ft"), default=None,
+                   help="units of the BVH files (default: the map's [source] units)")
+    i.add_argument("--up", choices=("y", "z"), default=None,
+                   help="up axis of the BVH files (default: the map's; the map's twist axes are in the file's axes)")
     i.add_argument("--fps", type=float, default=30.0, help="resample every clip to this rate (default 30)")
     i.add_argument("--split", default=None, help="split file (one BVH path per line), e.g. test_split.txt")
     g = i.add_mutually_exclusive_group()

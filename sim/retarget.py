@@ -639,41 +639,31 @@ def floor_offset(clip: MotionClip, *, contact_percentile: float = 2.0) -> float:
 
 @dataclass(frozen=True)
 class FootMetrics:
-    sliding_mm_per_frame: float   # mean horizontal displacement of a foot on contact frames
-    contact_fraction: float       # fraction of foot-frames in contact
-    max_penetration_mm: float     # deepest sole below the floor (0 when none)
+    sliding_mm_per_frame: float   # DESIGN.md FS of the clip's own foot joints on their own contact frames
+    contact_fraction: float       # fraction of foot-joint frames in contact
+    max_penetration_mm: float     # deepest sole point below the floor (0 when none)
     mean_penetration_mm: float    # mean depth over frames where a sole is below the floor (0 when none)
 
 
+FOOT_JOINTS = ("L_Ankle", "L_Toe", "R_Ankle", "R_Toe")
+
+
 def foot_metrics(clip: MotionClip, *, height: float = 0.05, speed: float = 0.01) -> FootMetrics:
-    """DESIGN.md's FS convention on the clip itself: a foot (ankle or toe body) is in contact where
-    it is < ``height`` above the floor and moves < ``speed`` m per frame; sliding is the mean
-    horizontal displacement on those frames.  Heights of ankle/toe joints are measured at their
-    soles (the lowest geom point), so a flat foot on the floor reads 0."""
-    sole = sole_heights(clip.body_pos, clip.body_quat)               # (T, 2)
-    T = clip.num_frames
-    slides, contacts = [], 0
-    total = 0
-    for si, side in enumerate(("L", "R")):
-        for part in ("Ankle", "Toe"):
-            bi = sk.BODY_INDEX[f"{side}_{part}"]
-            p = clip.body_pos[:, bi]
-            if T < 2:
-                continue
-            step = np.linalg.norm(np.diff(p, axis=0), axis=-1)
-            hstep = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=-1)
-            low = (p[1:, 2] - p[1:, 2].min() + sole[1:, si] < height) if False else (sole[1:, si] < height)
-            c = low & (step < speed)
-            total += c.size
-            contacts += int(c.sum())
-            slides.append(hstep[c])
-    allslide = np.concatenate(slides) if slides else np.zeros(0)
-    pen = np.clip(-sole, 0.0, None)
+    """Foot figures of a reference motion itself.  Sliding and contact follow DESIGN.md through
+    ``sim.metrics`` (a foot joint is in contact when < ``height`` above the floor and moving
+    < ``speed`` m/frame; FS = mean horizontal displacement on those frames), so a ground-truth row
+    computed later matches; penetration uses the soles (foot and toe boxes), not the joints."""
+    from .metrics import contact_mask, foot_sliding
+
+    feet = clip.body_pos[:, [sk.BODY_INDEX[b] for b in FOOT_JOINTS]]
+    contact = contact_mask(feet, height=height, speed=speed)
+    fs = foot_sliding(feet, contact) if clip.num_frames > 1 else 0.0
+    pen = np.clip(-sole_heights(clip.body_pos, clip.body_quat), 0.0, None)
     below = pen[pen > 0]
     return FootMetrics(
-        sliding_mm_per_frame=float(allslide.mean() * 1000.0) if allslide.size else 0.0,
-        contact_fraction=float(contacts / max(total, 1)),
-        max_penetration_mm=float(pen.max() * 1000.0) if pen.size else 0.0,
+        sliding_mm_per_frame=float(fs),
+        contact_fraction=float(contact.mean()),
+        max_penetration_mm=float(pen.max() * 1000.0),
         mean_penetration_mm=float(below.mean() * 1000.0) if below.size else 0.0,
     )
 

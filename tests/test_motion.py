@@ -191,6 +191,13 @@ def test_cli_import_export_and_info(tmp_path, capsys):
     assert main(["motion", "render", str(out), "--clip", "nope", "--out", str(tmp_path / "x.mp4")]) == 2
     assert "no clip named 'nope'" in capsys.readouterr().err
     assert main(["motion", "import", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    # units / up overrides of the map's [source] (a Z-up file in metres)
+    z = tmp_path / "z.bvh"
+    write_bvh(z, clip_to_bvh(random_motion(seed=1, duration=0.2), up="z", units="m"))
+    out_z = tmp_path / "z.npz"
+    assert main(["motion", "import", str(z), "--map", "identity", "--up", "z", "--units", "m", "--no-refine",
+                 "--quiet", "--out", str(out_z)]) == 0
+    assert np.abs(MotionLibrary.load(out_z)["z"].hinges - random_motion(seed=1, duration=0.2).hinges).max() < 1e-4
 
 
 def _gl_backend() -> str | None:
