@@ -72,7 +72,11 @@ class BvhMotion:
 
     @property
     def fps(self) -> float:
-        return 1.0 / self.frame_time
+        """1 / Frame Time, snapped to the nearest integer when within 1e-3 of it (files store a
+        rounded frame time: Bandai's 0.0333333 s means 30 fps, not 30.00003)."""
+        fps = 1.0 / self.frame_time
+        r = round(fps)
+        return float(r) if r > 0 and abs(fps - r) < 1e-3 else fps
 
     @property
     def num_frames(self) -> int:

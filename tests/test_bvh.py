@@ -41,7 +41,7 @@ def test_parse_small_and_fk_conventions():
     m = parse_bvh(SMALL, "small.bvh")
     assert m.names == ["hip", "knee"]
     assert m.joints[0].rotation_order == "ZXY" and m.joints[1].rotation_order == "XYZ"
-    assert m.num_frames == 2 and abs(m.fps - 30.0) < 1e-3
+    assert m.num_frames == 2 and m.fps == 30.0  # 0.0333333 s is a rounded 1/30
     p, R = m.fk(units="cm", up="y")
     # Y-up file (x, y, z) -> ours (z, x, y): hip at file (1, 90, 2) cm -> (0.02, 0.01, 0.90) m
     assert np.allclose(p[:, 0], [0.02, 0.01, 0.90])
@@ -132,7 +132,7 @@ def test_parse_shared_bandai_clip():
     m = read_bvh(f)
     assert len(m.joints) == 22 and m.names[:3] == ["joint_Root", "Hips", "Spine"]
     assert all(len(j.channels) == 6 and j.rotation_order == "ZXY" for j in m.joints)
-    assert abs(m.fps - 30.0) < 1e-3 and m.num_frames > 100
+    assert m.fps == 30.0 and m.num_frames > 100
     p, _ = m.fk(units="cm", up="y")
     # a standing adult: head 1.4-1.8 m above the feet, toes near the floor
     head, toe = p[:, m.index("Head"), 2], p[:, m.index("Toes_L"), 2]
