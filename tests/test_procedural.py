@@ -97,3 +97,27 @@ def test_random_motion_deterministic_and_in_limits():
     assert not np.array_equal(a.hinges, random_motion(seed=6).hinges)
     lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
     assert (a.hinges >= lo).all() and (a.hinges <= hi).all()
+
+
+def test_welded_pd_tracks_the_procedural_walk_within_5deg(walk_clip):
+    """The walk is a usable PD reference: with the root welded, PHC gains track it within 5 deg RMS."""
+    import mujoco
+
+    from physhmr.sim import humanoid
+    from physhmr.sim.physics_spec import PHYSICS_SPEC
+    from physhmr.sim.shadow import pd_targets_for_trajectory
+
+    m = humanoid.build_model(fixed_root=True, floor=False)
+    d = mujoco.MjData(m)
+    ref = walk_clip.hinges
+    d.qpos[:] = ref[0]
+    targets = pd_targets_for_trajectory(ref, walk_clip.fps)
+    got = np.empty_like(ref)
+    got[0] = d.qpos
+    for t in range(len(ref) - 1):
+        d.ctrl[:] = targets[t]
+        for _ in range(PHYSICS_SPEC.steps_per_control):
+            mujoco.mj_step(m, d)
+        got[t + 1] = d.qpos
+    rms = np.rad2deg(np.sqrt(np.mean((got - ref) ** 2, axis=0)))
+    assert rms.max() < 5.0, dict(zip(np.array(sk.HINGE_NAMES)[np.argsort(-rms)[:3]], np.sort(rms)[::-1][:3]))
