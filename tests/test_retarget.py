@@ -11,6 +11,7 @@ import pytest
 from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk
 from physhmr.sim.bvh import read_bvh, write_bvh
+from physhmr.sim.motion import MotionClip
 from physhmr.sim.procedural import random_motion
 from physhmr.sim.retarget import (JointMap, RefineOptions, RetargetError, clip_to_bvh, fk_numpy, foot_metrics,
                                   import_many, load_map, refine_positions, retarget, sole_heights)
@@ -32,6 +33,21 @@ def test_exact_recovery_of_our_own_skeleton(tmp_path, up):
     assert np.abs(res.clip.root_pos - clip.root_pos).max() < 1e-6
     assert np.abs(res.clip.body_pos - clip.body_pos).max() < 1e-5
     assert res.error_transfer.max() < 1e-5
+
+
+def test_exact_recovery_of_independent_random_poses(tmp_path):
+    """Random poses (|angle| < 1.2 rad, inside the limits), each its own one-frame BVH."""
+    rng = np.random.default_rng(11)
+    lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
+    jm = JointMap.identity(up="y")
+    for i in range(8):
+        h = np.clip(rng.uniform(-1.2, 1.2, size=(1, sk.NUM_HINGES)), lo, hi)
+        q = rot.axis_angle_to_quat(rng.normal(0, 1.0, size=(1, 3)))
+        clip = MotionClip.from_hinges(f"pose{i}", 30.0, rng.normal(0, 1, size=(1, 3)), q, h)
+        path = write_bvh(tmp_path / f"pose{i}.bvh", clip_to_bvh(clip))
+        res = retarget(read_bvh(path), jm, refine=None, height_offset=False)
+        assert np.abs(res.clip.hinges - h).max() < 1e-4
+        assert rot.quat_angle(rot.quat_mul(res.clip.root_quat, rot.quat_conj(q))).max() < 1e-6
 
 
 def test_refinement_pulls_joints_onto_the_targets():
