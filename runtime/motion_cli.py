@@ -130,9 +130,10 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def render_clip(clip, out: str | Path, *, width: int = 640, height: int = 480, fps: float | None = None,
-                distance: float = 3.5, azimuth: float = 135.0, elevation: float = -15.0) -> Path:
-    """Render kinematic playback of a clip to an mp4 (offscreen MuJoCo, tracking camera).
+                distance: float = 3.5, azimuth: float = 135.0, elevation: float = -15.0, sheet: int = 0) -> Path:
+    """Render kinematic playback of a clip to an mp4 (offscreen MuJoCo, camera following the pelvis).
 
+    ``sheet > 0``: instead, a PNG contact sheet of that many evenly spaced frames side by side.
     MUJOCO_GL must name a working offscreen backend (egl, osmesa) before mujoco is first imported.
     """
     import cv2
@@ -158,11 +159,16 @@ def render_clip(clip, out: str | Path, *, width: int = 640, height: int = 480, f
     opt = mujoco.MjvOption()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), float(fps or clip.fps), (width, height))
-    if not writer.isOpened():
-        raise _cli_error(f"{out}: OpenCV cannot open an 'mp4v' writer")
+    frames = (np.linspace(0, clip.num_frames - 1, sheet).round().astype(int) if sheet > 0
+              else np.arange(clip.num_frames))
+    writer = None
+    if sheet <= 0:
+        writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*"mp4v"), float(fps or clip.fps), (width, height))
+        if not writer.isOpened():
+            raise _cli_error(f"{out}: OpenCV cannot open an 'mp4v' writer")
+    tiles = []
     try:
-        for t in range(clip.num_frames):
+        for t in frames:
             data.qpos[ROOT_POS] = clip.root_pos[t]
             data.qpos[ROOT_QUAT] = clip.root_quat[t]
             data.qpos[HINGE_QPOS] = clip.hinges[t]
@@ -171,19 +177,27 @@ def render_clip(clip, out: str | Path, *, width: int = 640, height: int = 480, f
             renderer.update_scene(data, camera=cam, scene_option=opt)
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-            rgb = renderer.render()
-            writer.write(np.ascontiguousarray(rgb[:, :, ::-1]))
+            bgr = np.ascontiguousarray(renderer.render()[:, :, ::-1])
+            if writer is not None:
+                writer.write(bgr)
+            else:
+                tiles.append(bgr)
     finally:
-        writer.release()
+        if writer is not None:
+            writer.release()
         renderer.close()
+    if tiles and not cv2.imwrite(str(out), np.concatenate(tiles, axis=1)):
+        raise _cli_error(f"{out}: OpenCV cannot write the image")
     return out
 
 
 def _render(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
     clip = _load_clip(args.library, args.clip)
-    out = render_clip(clip, args.out, width=args.width, height=args.height)
-    print(f"wrote {out}: {clip.num_frames} frames of {clip.name} at {clip.fps:g} fps")
+    sheet = args.sheet if args.sheet else (5 if str(args.out).lower().endswith(".png") else 0)
+    out = render_clip(clip, args.out, width=args.width, height=args.height, sheet=sheet)
+    what = f"{sheet} frames" if sheet else f"{clip.num_frames} frames at {clip.fps:g} fps"
+    print(f"wrote {out}: {what} of {clip.name}")
     return 0
 
 
@@ -227,7 +241,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = s.add_parser("render", help="render a clip's kinematic playback to mp4 (offscreen MuJoCo)")
     r.add_argument("library", help="library .npz or single-clip .npz")
     r.add_argument("--clip", default=None, help="clip name (needed for a library)")
-    r.add_argument("--out", required=True, help="output .mp4")
+    r.add_argument("--out", required=True, help="output .mp4 (or .png: a contact sheet of --sheet frames)")
+    r.add_argument("--sheet", type=int, default=0, help="frames in a PNG contact sheet (default 5 for .png)")
     r.add_argument("--width", type=int, default=640)
     r.add_argument("--height", type=int, default=480)
     r.set_defaults(func=_render)
