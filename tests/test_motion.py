@@ -233,3 +233,9 @@ def test_cli_render_writes_an_mp4(tmp_path):
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 16
     ok, frame = cap.read()
     assert ok and frame.shape == (120, 160, 3) and frame.std() > 5  # not a blank image
+    sheet = tmp_path / "walk.png"
+    r = subprocess.run([sys.executable, "-m", "physhmr.runtime.cli", "motion", "render", str(clip), "--out", str(sheet),
+                        "--width", "80", "--height", "100", "--sheet", "3"], env=dict(os.environ, MUJOCO_GL=gl),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert cv2.imread(str(sheet)).shape == (100, 240, 3)
