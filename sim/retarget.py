@@ -290,12 +290,13 @@ def _min_rotation(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 class RefineOptions:
     iterations: int = 10
     prior: float = 3e-3          # weight of (hinge - rotation transfer)^2, m^2 per rad^2
+    trunk_prior: float = 0.3     # the same for Torso, Spine, Chest, Neck, Head, L/R_Thorax (keeps the spine as the source has it)
     root_prior: float = 1e-3     # weight of the root rotation change, m^2 per rad^2
     limit_weight: float = 0.3    # weight of squared limit violations, m^2 per rad^2
     damping: float = 1e-4        # initial Levenberg damping
-    smooth: float = 0.03         # arm joints: weight of |q - mean of its neighbours|^2, m^2 per rad^2
+    smooth: float = 0.1          # arm joints: weight of |q - mean of its neighbours|^2, m^2 per rad^2
     smooth_base: float = 0.003   # the same weight for the other joints
-    smooth_radius: int = 5       # neighbours on each side in that mean (triangular weights)
+    smooth_radius: int = 8       # neighbours on each side in that mean (triangular weights)
 
 
 @dataclass
@@ -513,6 +514,15 @@ def refine_positions(root_pos: np.ndarray, root_R: np.ndarray, hinges0: np.ndarr
     return rp, R, q
 
 
+_TRUNK = np.repeat([b in ("Torso", "Spine", "Chest", "Neck", "Head", "L_Thorax", "R_Thorax") for b in sk.JOINT_BODIES], 3)
+
+
+def _prior_weights(opt: "RefineOptions") -> np.ndarray:
+    """(69,) prior weight per hinge: the trunk's is ``trunk_prior`` (its rotations come straight
+    from the source spine; positions alone would bend it to make up for proportions)."""
+    return np.where(_TRUNK, opt.trunk_prior, opt.prior)
+
+
 def _neighbour_mean(q: np.ndarray, radius: int) -> np.ndarray:
     """Per frame, the triangular-weighted mean of the hinges of the ``radius`` frames on each side
     (the frame itself excluded; the ends use the frames that exist)."""
@@ -532,7 +542,7 @@ def _refine_cost(rp, R, q, R0, q0, m, kidx, target, sw, opt) -> np.ndarray:
     pos, _, _ = fk_numpy(rp, R, q)
     lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
     c = (((pos[:, kidx] - target) * sw) ** 2).sum(axis=(1, 2))
-    c += opt.prior * ((q - q0) ** 2).sum(-1)
+    c += (_prior_weights(opt) * (q - q0) ** 2).sum(-1)
     w = rot.quat_to_axis_angle(rot.mat_to_quat(R @ np.swapaxes(R0, -1, -2)))
     c += opt.root_prior * (w ** 2).sum(-1)
     viol = np.where(q > hi, q - hi, np.where(q < lo, q - lo, 0.0))
@@ -564,12 +574,12 @@ def _lm_step(rp, R, q, R0, q0, m, kidx, target, sw, mu, opt):
     g = np.einsum("tin,ti->tn", J, r)
     e = rot.quat_to_axis_angle(rot.mat_to_quat(R @ np.swapaxes(R0, -1, -2)))
     g[:, 3:6] += opt.root_prior * e
-    g[:, 6:] += opt.prior * (q - q0)
+    g[:, 6:] += _prior_weights(opt) * (q - q0)
     viol = np.where(q > hi, q - hi, np.where(q < lo, q - lo, 0.0))
     g[:, 6:] += opt.limit_weight * viol
     diag = np.zeros((T, n))
     diag[:, 3:6] = opt.root_prior
-    diag[:, 6:] = opt.prior + opt.limit_weight * (viol != 0.0)
+    diag[:, 6:] = _prior_weights(opt) + opt.limit_weight * (viol != 0.0)
     if m is not None:
         g[:, 6:] += m[1] * (q - m[0])
         diag[:, 6:] += m[1]

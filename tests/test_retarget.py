@@ -58,7 +58,7 @@ def test_refinement_pulls_joints_onto_the_targets():
     kidx = np.arange(sk.NUM_BODIES)
     R0 = rot.quat_to_mat(clip.root_quat)
     before = np.linalg.norm(fk_numpy(clip.root_pos, R0, h0)[0] - clip.body_pos, axis=-1)
-    opt = RefineOptions(smooth=0.0, smooth_base=0.0)
+    opt = RefineOptions(smooth=0.0, smooth_base=0.0, trunk_prior=RefineOptions().prior)
     rp, R, h = refine_positions(clip.root_pos, R0, h0, kidx, clip.body_pos, np.ones(sk.NUM_BODIES), opt)
     after = np.linalg.norm(fk_numpy(rp, R, h)[0] - clip.body_pos, axis=-1)
     assert before.mean() > 0.03
@@ -128,9 +128,12 @@ def test_bandai_feet_do_not_penetrate_and_joints_match(name):
     assert sole.min() >= -0.01, f"{name}: a sole is {-sole.min() * 100:.1f} cm below the floor"
     fm = foot_metrics(res.clip)
     assert fm.max_penetration_mm <= 10.0
-    assert res.error_refined.mean() < res.error_transfer.mean()
-    assert res.error_refined.mean() < 0.05
-    # feet and hands are the joints that matter most for contacts and keypoints
-    for b in ("L_Ankle", "R_Ankle", "L_Wrist", "R_Wrist"):
-        k = res.error_bodies.index(b)
-        assert res.error_refined[:, k].mean() < 0.05, b
+    legs = [res.error_bodies.index(b) for b in ("L_Hip", "L_Knee", "L_Ankle", "L_Toe", "R_Hip", "R_Knee", "R_Ankle", "R_Toe")]
+    assert res.error_refined[:, legs].mean() < 0.025, "legs (fitted firmly) do not match the scaled source"
+    assert res.error_refined[:, legs].mean() < 0.5 * res.error_transfer[:, legs].mean()
+    for b in ("L_Wrist", "R_Wrist"):
+        assert res.error_refined[:, res.error_bodies.index(b)].mean() < 0.08, b
+    # the spine keeps the source's shape: no folding to make up for the shorter Bandai torso
+    h = res.clip.hinges.reshape(-1, sk.NUM_JOINTS, 3)
+    for b in ("Torso", "Spine", "Chest"):
+        assert np.median(np.abs(h[:, sk.JOINT_BODIES.index(b)])) < 0.3, b
