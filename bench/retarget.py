@@ -32,6 +32,8 @@ from physhmr.sim.retarget import FOOT_JOINTS, RetargetResult, foot_metrics, impo
 
 REPO = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- retarget-report -->", "<!-- /retarget-report -->"
+LEGS = ("L_Hip", "L_Knee", "L_Ankle", "L_Toe", "R_Hip", "R_Knee", "R_Ankle", "R_Toe")
+ARMS = ("L_Elbow", "L_Wrist", "R_Elbow", "R_Wrist")
 
 
 @dataclass
@@ -43,6 +45,8 @@ class ClipRow:
     err_max: float
     err0_mean: float       # m, rotation transfer only
     per_body: np.ndarray   # (K,) mean error per position-mapped body
+    err_legs: float        # m, hips, knees, ankles, toes (fitted firmly)
+    err_arms: float        # m, elbows, wrists (fitted lightly)
     jump: float            # rad, largest per-frame hinge change
     limit_frac: float      # fraction of frames with any hinge > 1 deg outside its limits
     fs_ref: float          # mm/frame, retargeted clip
@@ -73,8 +77,11 @@ def clip_row(res: RetargetResult) -> ClipRow:
     lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
     out = np.maximum(c.hinges - hi, lo - c.hinges).max(axis=1) > np.deg2rad(1.0)
     jump = float(np.abs(np.diff(c.hinges, axis=0)).max()) if c.num_frames > 1 else 0.0
+    legs = [res.error_bodies.index(b) for b in LEGS if b in res.error_bodies]
+    arms = [res.error_bodies.index(b) for b in ARMS if b in res.error_bodies]
     return ClipRow(c.name, group, c.num_frames, float(res.error_refined.mean()), float(res.error_refined.max()),
-                   float(res.error_transfer.mean()), res.error_refined.mean(axis=0), jump, float(out.mean()),
+                   float(res.error_transfer.mean()), res.error_refined.mean(axis=0),
+                   float(res.error_refined[:, legs].mean()), float(res.error_refined[:, arms].mean()), jump, float(out.mean()),
                    fm.sliding_mm_per_frame, fm.max_penetration_mm, fs_src, contact_src)
 
 
@@ -89,18 +96,22 @@ def markdown(rows: list[ClipRow], bodies: tuple[str, ...], seconds: float, n_fil
     lines.append(f"{len(rows)} of {n_files} clips ({frames} frames at 30 fps) retargeted in {seconds:.0f} s on this "
                  f"2-core machine ({seconds / max(len(rows), 1):.2f} s a clip); {len(failures)} file(s) failed.")
     lines.append("")
-    lines.append("Errors are frame-weighted means over clips; \"max\" is the largest over all frames and joints. "
-                 "FS in mm/frame, penetration in mm.")
+    lines.append("Errors: distance from each humanoid joint to its scaled source joint, frame-weighted means over "
+                 "clips; legs = hips, knees, ankles, toes; arms = elbows, wrists; all = the 19 mapped joints "
+                 "(with the pelvis, neck, head, thorax and shoulder joints, reported but not fitted: see Limits); "
+                 "\"max\" over all frames and joints. FS in mm/frame, penetration in mm.")
     lines.append("")
-    lines.append("| group | clips | frames | joint err mean (cm) | joint err max (cm) | rotation transfer only, mean (cm) "
-                 "| max hinge jump (rad) | frames outside limits | FS reference | FS source | max penetration |")
-    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    lines.append("| group | clips | frames | legs err (cm) | arms err (cm) | all 19 joints err (cm) | max (cm) "
+                 "| all, rotation transfer only (cm) | max hinge jump (rad) | frames outside limits | FS reference "
+                 "| FS source | max penetration |")
+    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     groups = defaultdict(list)
     for r in rows:
         groups[r.group].append(r)
 
     def row(label, rs):
-        return (f"| {label} | {len(rs)} | {sum(r.frames for r in rs)} | {_wavg(rs, 'err_mean') * 100:.2f} | "
+        return (f"| {label} | {len(rs)} | {sum(r.frames for r in rs)} | {_wavg(rs, 'err_legs') * 100:.2f} | "
+                f"{_wavg(rs, 'err_arms') * 100:.2f} | {_wavg(rs, 'err_mean') * 100:.2f} | "
                 f"{max(r.err_max for r in rs) * 100:.1f} | {_wavg(rs, 'err0_mean') * 100:.2f} | "
                 f"{max(r.jump for r in rs):.2f} | {_wavg(rs, 'limit_frac') * 100:.1f} % | {_wavg(rs, 'fs_ref'):.2f} | "
                 f"{_wavg(rs, 'fs_src'):.2f} | {max(r.pen_ref for r in rs):.1f} |")
