@@ -15,10 +15,12 @@ Pipeline (:func:`retarget`):
    bodies no source joint maps to (Bandai has no hands) are held at zero.  Local rotations are
    decomposed into the 69 hinge angles on one continuous branch.
 4. Position refinement: the source is scaled uniformly to the humanoid (``scale = "legs"``: the
-   ratio of hip-knee-ankle lengths), and a damped Gauss-Newton solve over (root position, root
+   ratio of hip-knee-ankle lengths), and a Levenberg-Marquardt solve over (root position, root
    rotation, 69 hinges), vectorised over frames, moves the mapped joints onto the scaled source
-   joint positions; a prior keeps the hinges near the rotation transfer (twists, unmapped
-   joints) and a penalty keeps them inside the skeleton's limits.
+   joint positions with the map's per-joint weights; a prior keeps the hinges near the rotation
+   transfer (much stiffer on the spine, so proportions are not made up by folding it), a penalty
+   keeps them inside the skeleton's limits, and a temporal smoothness term carries the arms
+   through gimbal lock without jumps (see :func:`refine_positions`).
 5. Height offset: the clip is shifted vertically so the feet's soles (the foot and toe boxes of
    the skeleton table) touch the floor; no sole goes below -1 cm on any frame.
 
