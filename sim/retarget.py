@@ -24,7 +24,8 @@ Pipeline (:func:`retarget`):
 5. Height offset: the clip is shifted vertically so the feet's soles (the foot and toe boxes of
    the skeleton table) touch the floor; no sole goes below -1 cm on any frame.
 
-:func:`foot_metrics` and :func:`joint_errors` give the figures ``bench/retarget.py`` reports.
+:class:`RetargetResult` (joint errors before/after refinement) and :func:`foot_metrics` give the
+figures ``bench/retarget.py`` reports.
 """
 
 from __future__ import annotations
@@ -489,12 +490,14 @@ def refine_positions(root_pos: np.ndarray, root_R: np.ndarray, hinges0: np.ndarr
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on (root pos 3, root rotation 3, hinges 69) per frame, all frames at once.
 
-    Minimises, per frame, sum_k w_k |p_k - target_k|^2 + prior |q - q0|^2 + root_prior |log(R R0^T)|^2
-    + limit_weight |limit violation|^2 + smooth |q - (q_prev + q_next) / 2|^2, the last with the
-    neighbours of the previous iterate (a Jacobi sweep, so frames stay independent and vectorised):
-    near a hinge singularity (a middle angle near +-90 deg) it trades a little of the unobserved
-    twist for hinge trajectories without jumps.  A frame's step is kept only where it lowers that
-    frame's cost (else its damping grows tenfold).  Frames go in chunks of ``chunk`` (memory).
+    Minimises, per frame, sum_k w_k |p_k - target_k|^2 + prior_j |q - q0|^2 (``trunk_prior`` on the
+    spine, neck, head and clavicles) + root_prior |log(R R0^T)|^2 + limit_weight |limit violation|^2
+    + s_j |q - m|^2, where m is the triangular-weighted mean of the previous iterate's hinges over
+    ``smooth_radius`` frames on each side (a Jacobi sweep, so frames stay independent and
+    vectorised) and s_j is ``smooth`` on the arm joints, ``smooth_base`` elsewhere.  Near gimbal
+    lock (a middle angle near +-90 deg) that term trades a little of the unobserved twist for
+    hinge trajectories without jumps.  A frame's step is kept only where it lowers that frame's
+    cost (else its damping grows tenfold).  Frames go in chunks of ``chunk`` (memory).
     """
     T = hinges0.shape[0]
     rp, R, q = root_pos.copy(), root_R.copy(), hinges0.copy()
