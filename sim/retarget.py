@@ -15,14 +15,17 @@ Pipeline (:func:`retarget`):
    bodies no source joint maps to (Bandai has no hands) are held at zero.  Local rotations are
    decomposed into the 69 hinge angles on one continuous branch.
 4. Position refinement: the source is scaled uniformly to the humanoid (``scale = "legs"``: the
-   ratio of hip-knee-ankle lengths), and a damped Gauss-Newton solve over (root position, root
+   ratio of hip-knee-ankle lengths), and a Levenberg-Marquardt solve over (root position, root
    rotation, 69 hinges), vectorised over frames, moves the mapped joints onto the scaled source
-   joint positions; a prior keeps the hinges near the rotation transfer (twists, unmapped
-   joints) and a penalty keeps them inside the skeleton's limits.
+   joint positions with the map's per-joint weights; a prior keeps the hinges near the rotation
+   transfer (much stiffer on the spine, so proportions are not made up by folding it), a penalty
+   keeps them inside the skeleton's limits, and a temporal smoothness term carries the arms
+   through gimbal lock without jumps (see :func:`refine_positions`).
 5. Height offset: the clip is shifted vertically so the feet's soles (the foot and toe boxes of
    the skeleton table) touch the floor; no sole goes below -1 cm on any frame.
 
-:func:`foot_metrics` and :func:`joint_errors` give the figures ``bench/retarget.py`` reports.
+:class:`RetargetResult` (joint errors before/after refinement) and :func:`foot_metrics` give the
+figures ``bench/retarget.py`` reports.
 """
 
 from __future__ import annotations
@@ -290,12 +293,13 @@ def _min_rotation(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 class RefineOptions:
     iterations: int = 10
     prior: float = 3e-3          # weight of (hinge - rotation transfer)^2, m^2 per rad^2
+    trunk_prior: float = 0.3     # the same for Torso, Spine, Chest, Neck, Head, L/R_Thorax (keeps the spine as the source has it)
     root_prior: float = 1e-3     # weight of the root rotation change, m^2 per rad^2
-    limit_weight: float = 0.01   # weight of squared limit violations, m^2 per rad^2
+    limit_weight: float = 0.3    # weight of squared limit violations, m^2 per rad^2
     damping: float = 1e-4        # initial Levenberg damping
-    smooth: float = 0.03         # arm joints: weight of |q - mean of its neighbours|^2, m^2 per rad^2
+    smooth: float = 0.1          # arm joints: weight of |q - mean of its neighbours|^2, m^2 per rad^2
     smooth_base: float = 0.003   # the same weight for the other joints
-    smooth_radius: int = 5       # neighbours on each side in that mean (triangular weights)
+    smooth_radius: int = 8       # neighbours on each side in that mean (triangular weights)
 
 
 @dataclass
@@ -486,12 +490,14 @@ def refine_positions(root_pos: np.ndarray, root_R: np.ndarray, hinges0: np.ndarr
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Levenberg-Marquardt on (root pos 3, root rotation 3, hinges 69) per frame, all frames at once.
 
-    Minimises, per frame, sum_k w_k |p_k - target_k|^2 + prior |q - q0|^2 + root_prior |log(R R0^T)|^2
-    + limit_weight |limit violation|^2 + smooth |q - (q_prev + q_next) / 2|^2, the last with the
-    neighbours of the previous iterate (a Jacobi sweep, so frames stay independent and vectorised):
-    near a hinge singularity (a middle angle near +-90 deg) it trades a little of the unobserved
-    twist for hinge trajectories without jumps.  A frame's step is kept only where it lowers that
-    frame's cost (else its damping grows tenfold).  Frames go in chunks of ``chunk`` (memory).
+    Minimises, per frame, sum_k w_k |p_k - target_k|^2 + prior_j |q - q0|^2 (``trunk_prior`` on the
+    spine, neck, head and clavicles) + root_prior |log(R R0^T)|^2 + limit_weight |limit violation|^2
+    + s_j |q - m|^2, where m is the triangular-weighted mean of the previous iterate's hinges over
+    ``smooth_radius`` frames on each side (a Jacobi sweep, so frames stay independent and
+    vectorised) and s_j is ``smooth`` on the arm joints, ``smooth_base`` elsewhere.  Near gimbal
+    lock (a middle angle near +-90 deg) that term trades a little of the unobserved twist for
+    hinge trajectories without jumps.  A frame's step is kept only where it lowers that frame's
+    cost (else its damping grows tenfold).  Frames go in chunks of ``chunk`` (memory).
     """
     T = hinges0.shape[0]
     rp, R, q = root_pos.copy(), root_R.copy(), hinges0.copy()
@@ -513,6 +519,15 @@ def refine_positions(root_pos: np.ndarray, root_R: np.ndarray, hinges0: np.ndarr
     return rp, R, q
 
 
+_TRUNK = np.repeat([b in ("Torso", "Spine", "Chest", "Neck", "Head", "L_Thorax", "R_Thorax") for b in sk.JOINT_BODIES], 3)
+
+
+def _prior_weights(opt: "RefineOptions") -> np.ndarray:
+    """(69,) prior weight per hinge: the trunk's is ``trunk_prior`` (its rotations come straight
+    from the source spine; positions alone would bend it to make up for proportions)."""
+    return np.where(_TRUNK, opt.trunk_prior, opt.prior)
+
+
 def _neighbour_mean(q: np.ndarray, radius: int) -> np.ndarray:
     """Per frame, the triangular-weighted mean of the hinges of the ``radius`` frames on each side
     (the frame itself excluded; the ends use the frames that exist)."""
@@ -532,7 +547,7 @@ def _refine_cost(rp, R, q, R0, q0, m, kidx, target, sw, opt) -> np.ndarray:
     pos, _, _ = fk_numpy(rp, R, q)
     lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
     c = (((pos[:, kidx] - target) * sw) ** 2).sum(axis=(1, 2))
-    c += opt.prior * ((q - q0) ** 2).sum(-1)
+    c += (_prior_weights(opt) * (q - q0) ** 2).sum(-1)
     w = rot.quat_to_axis_angle(rot.mat_to_quat(R @ np.swapaxes(R0, -1, -2)))
     c += opt.root_prior * (w ** 2).sum(-1)
     viol = np.where(q > hi, q - hi, np.where(q < lo, q - lo, 0.0))
@@ -564,12 +579,12 @@ def _lm_step(rp, R, q, R0, q0, m, kidx, target, sw, mu, opt):
     g = np.einsum("tin,ti->tn", J, r)
     e = rot.quat_to_axis_angle(rot.mat_to_quat(R @ np.swapaxes(R0, -1, -2)))
     g[:, 3:6] += opt.root_prior * e
-    g[:, 6:] += opt.prior * (q - q0)
+    g[:, 6:] += _prior_weights(opt) * (q - q0)
     viol = np.where(q > hi, q - hi, np.where(q < lo, q - lo, 0.0))
     g[:, 6:] += opt.limit_weight * viol
     diag = np.zeros((T, n))
     diag[:, 3:6] = opt.root_prior
-    diag[:, 6:] = opt.prior + opt.limit_weight * (viol != 0.0)
+    diag[:, 6:] = _prior_weights(opt) + opt.limit_weight * (viol != 0.0)
     if m is not None:
         g[:, 6:] += m[1] * (q - m[0])
         diag[:, 6:] += m[1]
@@ -639,41 +654,31 @@ def floor_offset(clip: MotionClip, *, contact_percentile: float = 2.0) -> float:
 
 @dataclass(frozen=True)
 class FootMetrics:
-    sliding_mm_per_frame: float   # mean horizontal displacement of a foot on contact frames
-    contact_fraction: float       # fraction of foot-frames in contact
-    max_penetration_mm: float     # deepest sole below the floor (0 when none)
+    sliding_mm_per_frame: float   # DESIGN.md FS of the clip's own foot joints on their own contact frames
+    contact_fraction: float       # fraction of foot-joint frames in contact
+    max_penetration_mm: float     # deepest sole point below the floor (0 when none)
     mean_penetration_mm: float    # mean depth over frames where a sole is below the floor (0 when none)
 
 
+FOOT_JOINTS = ("L_Ankle", "L_Toe", "R_Ankle", "R_Toe")
+
+
 def foot_metrics(clip: MotionClip, *, height: float = 0.05, speed: float = 0.01) -> FootMetrics:
-    """DESIGN.md's FS convention on the clip itself: a foot (ankle or toe body) is in contact where
-    it is < ``height`` above the floor and moves < ``speed`` m per frame; sliding is the mean
-    horizontal displacement on those frames.  Heights of ankle/toe joints are measured at their
-    soles (the lowest geom point), so a flat foot on the floor reads 0."""
-    sole = sole_heights(clip.body_pos, clip.body_quat)               # (T, 2)
-    T = clip.num_frames
-    slides, contacts = [], 0
-    total = 0
-    for si, side in enumerate(("L", "R")):
-        for part in ("Ankle", "Toe"):
-            bi = sk.BODY_INDEX[f"{side}_{part}"]
-            p = clip.body_pos[:, bi]
-            if T < 2:
-                continue
-            step = np.linalg.norm(np.diff(p, axis=0), axis=-1)
-            hstep = np.linalg.norm(np.diff(p[:, :2], axis=0), axis=-1)
-            low = (p[1:, 2] - p[1:, 2].min() + sole[1:, si] < height) if False else (sole[1:, si] < height)
-            c = low & (step < speed)
-            total += c.size
-            contacts += int(c.sum())
-            slides.append(hstep[c])
-    allslide = np.concatenate(slides) if slides else np.zeros(0)
-    pen = np.clip(-sole, 0.0, None)
+    """Foot figures of a reference motion itself.  Sliding and contact follow DESIGN.md through
+    ``sim.metrics`` (a foot joint is in contact when < ``height`` above the floor and moving
+    < ``speed`` m/frame; FS = mean horizontal displacement on those frames), so a ground-truth row
+    computed later matches; penetration uses the soles (foot and toe boxes), not the joints."""
+    from .metrics import contact_mask, foot_sliding
+
+    feet = clip.body_pos[:, [sk.BODY_INDEX[b] for b in FOOT_JOINTS]]
+    contact = contact_mask(feet, height=height, speed=speed)
+    fs = foot_sliding(feet, contact) if clip.num_frames > 1 else 0.0
+    pen = np.clip(-sole_heights(clip.body_pos, clip.body_quat), 0.0, None)
     below = pen[pen > 0]
     return FootMetrics(
-        sliding_mm_per_frame=float(allslide.mean() * 1000.0) if allslide.size else 0.0,
-        contact_fraction=float(contacts / max(total, 1)),
-        max_penetration_mm=float(pen.max() * 1000.0) if pen.size else 0.0,
+        sliding_mm_per_frame=float(fs),
+        contact_fraction=float(contact.mean()),
+        max_penetration_mm=float(pen.max() * 1000.0),
         mean_penetration_mm=float(below.mean() * 1000.0) if below.size else 0.0,
     )
 
