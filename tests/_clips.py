@@ -41,8 +41,8 @@ def standing_wave_clip(T: int = 90, fps: float = 30.0, name: str = "stand_wave",
     t = np.arange(T) / fps
     h = np.zeros((T, 69))
     ix = sk.HINGE_NAMES.index
-    h[:, ix("L_Shoulder_x")] = 1.2
-    h[:, ix("R_Shoulder_x")] = -1.2 + amp * np.sin(2 * np.pi * 0.5 * t)
+    h[:, ix("L_Shoulder_x")] = -1.2
+    h[:, ix("R_Shoulder_x")] = 1.2 + amp * np.sin(2 * np.pi * 0.5 * t)
     h[:, ix("R_Elbow_z")] = -0.3 - 0.3 * (1 - np.cos(2 * np.pi * 0.5 * t))
     root = np.tile([0.0, 0.0, sk.standing_height() + 0.002], (T, 1))
     quat = np.tile([1.0, 0, 0, 0], (T, 1))

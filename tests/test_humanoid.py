@@ -148,8 +148,8 @@ def _walk_hinges(T: int, fps: float = 30.0) -> np.ndarray:
     set_("R_Knee_y", 0.55 * np.clip(np.sin(w * t + 1.2 + np.pi), 0, None) + 0.1)
     set_("L_Ankle_y", 0.2 * np.sin(w * t + 0.5))
     set_("R_Ankle_y", -0.2 * np.sin(w * t + 0.5))
-    set_("L_Shoulder_x", 1.2 * np.ones(T))  # arms down from the T-pose
-    set_("R_Shoulder_x", -1.2 * np.ones(T))
+    set_("L_Shoulder_x", -1.2 * np.ones(T))  # arms down from the T-pose
+    set_("R_Shoulder_x", 1.2 * np.ones(T))
     set_("L_Shoulder_y", 0.35 * np.sin(w * t))
     set_("R_Shoulder_y", -0.35 * np.sin(w * t))
     set_("L_Elbow_z", 0.4 + 0.2 * np.sin(w * t))

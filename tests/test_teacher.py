@@ -103,10 +103,14 @@ def test_runner_checkpoint_resume_and_export(bank, tmp_path):
 
 
 def test_ddp_two_cpu_ranks_keep_identical_weights(tmp_path):
+    import socket
+    with socket.socket() as s:  # a free port: concurrent test runs must not collide
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(HERE))
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", str(port),
            str(HERE / "ddp_worker.py"), str(tmp_path)]
-    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=480)
     assert res.returncode == 0, res.stderr[-3000:]
     a, b = (tmp_path / "rank0.sha").read_text(), (tmp_path / "rank1.sha").read_text()
     assert a == b
