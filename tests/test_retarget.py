@@ -11,6 +11,7 @@ import pytest
 from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk
 from physhmr.sim.bvh import read_bvh, write_bvh
+from physhmr.sim.motion import MotionClip
 from physhmr.sim.procedural import random_motion
 from physhmr.sim.retarget import (JointMap, RefineOptions, RetargetError, clip_to_bvh, fk_numpy, foot_metrics,
                                   import_many, load_map, refine_positions, retarget, sole_heights)
@@ -34,6 +35,21 @@ def test_exact_recovery_of_our_own_skeleton(tmp_path, up):
     assert res.error_transfer.max() < 1e-5
 
 
+def test_exact_recovery_of_independent_random_poses(tmp_path):
+    """Random poses (|angle| < 1.2 rad, inside the limits), each its own one-frame BVH."""
+    rng = np.random.default_rng(11)
+    lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
+    jm = JointMap.identity(up="y")
+    for i in range(8):
+        h = np.clip(rng.uniform(-1.2, 1.2, size=(1, sk.NUM_HINGES)), lo, hi)
+        q = rot.axis_angle_to_quat(rng.normal(0, 1.0, size=(1, 3)))
+        clip = MotionClip.from_hinges(f"pose{i}", 30.0, rng.normal(0, 1, size=(1, 3)), q, h)
+        path = write_bvh(tmp_path / f"pose{i}.bvh", clip_to_bvh(clip))
+        res = retarget(read_bvh(path), jm, refine=None, height_offset=False)
+        assert np.abs(res.clip.hinges - h).max() < 1e-4
+        assert rot.quat_angle(rot.quat_mul(res.clip.root_quat, rot.quat_conj(q))).max() < 1e-6
+
+
 def test_refinement_pulls_joints_onto_the_targets():
     """From disturbed hinges, the LM refinement moves every mapped joint back onto its target."""
     clip = random_motion(seed=8, duration=0.5, amplitude=0.6)
@@ -42,7 +58,7 @@ def test_refinement_pulls_joints_onto_the_targets():
     kidx = np.arange(sk.NUM_BODIES)
     R0 = rot.quat_to_mat(clip.root_quat)
     before = np.linalg.norm(fk_numpy(clip.root_pos, R0, h0)[0] - clip.body_pos, axis=-1)
-    opt = RefineOptions(smooth=0.0, smooth_base=0.0)
+    opt = RefineOptions(smooth=0.0, smooth_base=0.0, trunk_prior=RefineOptions().prior)
     rp, R, h = refine_positions(clip.root_pos, R0, h0, kidx, clip.body_pos, np.ones(sk.NUM_BODIES), opt)
     after = np.linalg.norm(fk_numpy(rp, R, h)[0] - clip.body_pos, axis=-1)
     assert before.mean() > 0.03
@@ -112,9 +128,12 @@ def test_bandai_feet_do_not_penetrate_and_joints_match(name):
     assert sole.min() >= -0.01, f"{name}: a sole is {-sole.min() * 100:.1f} cm below the floor"
     fm = foot_metrics(res.clip)
     assert fm.max_penetration_mm <= 10.0
-    assert res.error_refined.mean() < res.error_transfer.mean()
-    assert res.error_refined.mean() < 0.05
-    # feet and hands are the joints that matter most for contacts and keypoints
-    for b in ("L_Ankle", "R_Ankle", "L_Wrist", "R_Wrist"):
-        k = res.error_bodies.index(b)
-        assert res.error_refined[:, k].mean() < 0.05, b
+    legs = [res.error_bodies.index(b) for b in ("L_Hip", "L_Knee", "L_Ankle", "L_Toe", "R_Hip", "R_Knee", "R_Ankle", "R_Toe")]
+    assert res.error_refined[:, legs].mean() < 0.025, "legs (fitted firmly) do not match the scaled source"
+    assert res.error_refined[:, legs].mean() < 0.5 * res.error_transfer[:, legs].mean()
+    for b in ("L_Wrist", "R_Wrist"):
+        assert res.error_refined[:, res.error_bodies.index(b)].mean() < 0.08, b
+    # the spine keeps the source's shape: no folding to make up for the shorter Bandai torso
+    h = res.clip.hinges.reshape(-1, sk.NUM_JOINTS, 3)
+    for b in ("Torso", "Spine", "Chest"):
+        assert np.median(np.abs(h[:, sk.JOINT_BODIES.index(b)])) < 0.3, b
