@@ -161,3 +161,14 @@ def test_kin_refines_a_noisy_encoder_pose_on_the_landmarks(walk):
 
     raw, refined = run(0), run(3)
     assert refined < 0.6 * raw, (raw, refined)
+
+
+def test_kin_encoder_and_benchmark_import_no_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys; import physhmr.runtime.kin, physhmr.runtime.encoder, physhmr.runtime.synthetic_view, "
+            "physhmr.training.synthetic, physhmr.training.bench_quality; print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
