@@ -68,3 +68,14 @@ def test_cli_registered():
     p = build_parser()
     a = p.parse_args(["bench", "quality", "--max-clips", "2"])
     assert a.func is B._run_cli and a.max_clips == 2
+
+
+def test_tune_kin_never_makes_the_objective_worse(monkeypatch):
+    from physhmr.runtime.kin import KinConfig
+    from physhmr.training import tune_kin
+
+    monkeypatch.setattr(tune_kin, "GRID", {"pos_accel_std": [0.75, 50.0], "floor_weight": [0.0, 1.0]})
+    clip = procedural.walk(60 / 30.0).slice(0, 60)
+    cfg, start, best = tune_kin.tune([clip], KinConfig(pos_accel_std=50.0), sweeps=1, say=lambda *_: None)
+    assert best <= start
+    assert cfg.pos_accel_std in (0.75, 50.0) and cfg.floor_weight in (0.0, 1.0, KinConfig().floor_weight)
