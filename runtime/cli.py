@@ -19,7 +19,20 @@ COMMAND_MODULES: list[str] = [
     "physhmr.runtime.calibrate",
     "physhmr.runtime.pose",
     "physhmr.drivers.cli",
+    "physhmr.runtime.run_cli",
 ]
+
+
+def command_group(subparsers, name: str, help: str):
+    """The sub-subparsers of command ``name`` (``physhmr export ...``), created on first use, so
+    several modules can add subcommands to one group in any order."""
+    existing = subparsers.choices.get(name)
+    if existing is not None:
+        return existing._physhmr_group
+    parser = subparsers.add_parser(name, help=help)
+    group = parser.add_subparsers(dest=f"{name}_what", required=True, metavar="WHAT")
+    parser._physhmr_group = group
+    return group
 
 
 class CLIError(Exception):

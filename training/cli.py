@@ -121,8 +121,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--export", default=None, metavar="DIR", help="export the bundle here when done")
     t.set_defaults(func=_train_teacher)
 
-    ex = sub.add_parser("export", help="export trained policies as bundles")
-    es = ex.add_subparsers(dest="export_what", required=True, metavar="WHAT")
+    from physhmr.runtime.cli import command_group
+    es = command_group(sub, "export", "export trained policies as bundles, runs as BVH / SMPL")
     e = es.add_parser("teacher", help="checkpoint -> ONNX bundle")
     e.add_argument("--run", default="runs/teacher", help="run folder with checkpoint.pt")
     e.add_argument("--out", default=str(REPO_ROOT / "policies" / "teacher"))

@@ -1,0 +1,939 @@
+"""The streaming runtime: Source → pose → camera model → (encoder) → Kin → policy → ShadowSim, 30 Hz.
+
+Python API (the CLI uses exactly this)::
+
+    from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
+    opened = open_source("video.mp4", PipelineConfig())
+    pipe = Pipeline(opened, PipelineConfig(mode="auto", out="overlay.mp4", record="run.npz"))
+    summary = pipe.run()          # RunSummary: ticks, latency percentiles, drops, plausibility ...
+
+Timing modes
+  * replay (default for files): every frame becomes one tick, as fast as the machine allows; a
+    producer thread decodes and runs the pose stage one frame ahead of the control tick (both
+    cores work: onnxruntime releases the GIL), so the output is bit-for-bit deterministic.
+  * real time (live sources, ``realtime=True``): a capture thread keeps only the newest frame, a
+    pose worker keeps only its newest result, the control loop ticks on a 30 Hz wall-clock
+    schedule; stale frames are dropped and counted, a tick that ends past its deadline is an
+    overrun, and when the loop falls more than a tick behind the schedule jumps ahead (latency
+    never accumulates).  Rendering is the first thing dropped when a tick has no slack.
+
+Policy modes: ``kinematic`` (the avatar is the Kin pose, no physics), ``track`` (the teacher tracks
+Kin with a causally extrapolated t+1 reference), ``v2a`` (the student bundle), ``auto`` (the best
+bundle present: student, else teacher, else kinematic).
+
+Recovery: no person → the teacher tracks a standing reference at the avatar's place and heading
+(zeros are never fed to the student); when the person is found again the reference blends back
+over ``blend_ticks``.  Fall (or a MuJoCo divergence) → the avatar is teleported to the current
+Kin pose lifted clear of the floor; only the output (render, recording, VMC, rig) is blended
+from the pre-reset pose, and rigs are told to hold while it lasts, then ramp in.  A NaN/inf in
+any model output skips the tick: counted, logged, the avatar holds its last PD targets.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from physhmr.policies.bundle import BundleError, load_bundle
+from physhmr.runtime import recording as recmod
+from physhmr.runtime.pose import PoseResult
+from physhmr.runtime.sources import Frame, Source, SourceError
+from physhmr.runtime.stages import (BlazePoseStage, CameraStage, CameraStageConfig, KinState, NonFiniteOutput, Pose,
+                                    ReferenceState, StudentPolicy, TeacherPolicy, as_kin_state, blend_pose,
+                                    check_finite, estimator_kin_factory, extrapolate, find_bundles, fixed_camera,
+                                    kin_finite, standing_pose, student_fields)
+from physhmr.runtime.telemetry import LatencyStats, PlausibilityMeter, TelemetryWriter
+from physhmr.sim import skeleton as sk
+from physhmr.sim.humanoid import HINGE_QPOS, NQ, ROOT_POS, ROOT_QUAT
+from physhmr.sim.motion import Kinematics
+from physhmr.sim.observations import BodyState
+from physhmr.sim.physics_spec import PHYSICS_SPEC
+
+log = logging.getLogger("physhmr.runtime")
+
+MODES = ("auto", "v2a", "track", "kinematic")
+
+
+class PipelineError(RuntimeError):
+    """Bad input to the runtime (source, bundle, config); the message names it."""
+
+
+@dataclass
+class PipelineConfig:
+    """Options of a run.  Also readable from a TOML file's ``[run]`` table (:func:`load_config`)."""
+
+    mode: str = "auto"
+    """auto | v2a | track | kinematic."""
+    realtime: bool = False
+    """Real-time timing (newest frame, drops, deadlines); False: replay every frame deterministically."""
+    policy: str | None = None
+    """Bundle folder for v2a (student) or track (a teacher bundle); default policies/default."""
+    teacher: str | None = None
+    """Teacher bundle for track mode and the no-person recovery; default policies/teacher."""
+    calib: str | None = None
+    """Camera intrinsics file (TOML/JSON from ``physhmr calibrate``)."""
+    hfov_deg: float = 60.0
+    """Field-of-view guess when neither the source nor a calibration gives intrinsics."""
+    camera_height_m: float | None = None
+    """Known camera height (metres) for the static camera estimate."""
+    mirror: bool = False
+    """Selfie view: flip frames and swap left/right."""
+    max_frames: int = 0
+    """Stop after this many frames (0: the whole source)."""
+    record: str | None = None
+    """Incremental recording (.npz)."""
+    out: str | None = None
+    """Overlay video (.mp4/.avi): input with keypoints and reprojected sites, beside the avatar."""
+    telemetry: str | None = None
+    """Telemetry JSON lines."""
+    vmc: str | None = None
+    """HOST:PORT for the VMC/OSC pose stream."""
+    render_avatar: bool = True
+    """Render the avatar beside the input in the overlay."""
+    render_height: int = 360
+    """Overlay height in pixels."""
+    view: bool = False
+    """MuJoCo passive viewer (needs a display)."""
+    pose_threads: int = 1
+    """onnxruntime threads of each pose model."""
+    policy_threads: int = 1
+    """onnxruntime threads of the policy."""
+    no_person_ticks: int = 3
+    """Ticks without a person before the standing-reference recovery starts."""
+    blend_ticks: int = 10
+    """Ticks over which the reference (re-acquire) and the output (reset) are blended."""
+    reset_lift: float = 0.03
+    """Clearance (m) above the floor of the lowest keypoint site after a fall reset."""
+    camera_frames: int = 90
+    """Frames tried for the static camera estimate before the default camera is used."""
+    progress: bool = True
+    """Progress bar (replay) / status line (real time)."""
+    status_every_s: float = 1.0
+    """Status line refresh period."""
+
+
+def load_config(path: str | Path, base: PipelineConfig | None = None) -> PipelineConfig:
+    """A PipelineConfig from a TOML file's ``[run]`` table; unknown keys are an error naming them."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise PipelineError(f"config file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise PipelineError(f"{path}: not valid TOML: {exc}") from None
+    table = data.get("run", {})
+    if not isinstance(table, dict):
+        raise PipelineError(f"{path}: [run] must be a table")
+    names = {f.name for f in fields(PipelineConfig)}
+    unknown = sorted(set(table) - names)
+    if unknown:
+        raise PipelineError(f"{path}: [run] has unknown keys {unknown} (known: {sorted(names)})")
+    cfg = base or PipelineConfig()
+    for k, v in table.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+# ------------------------------------------------------------------------------ sources
+
+@dataclass
+class OpenedSource:
+    """A source with the stages that fit it."""
+
+    source: Source
+    description: str
+    pose_stage: Any = None
+    """None: BlazePose."""
+    camera: Any = None
+    """A fixed CameraModel, or None: estimated."""
+    kin: Any = None
+    """A Kin instance for this source (reference clips), or None: the estimator."""
+    frames: int | None = None
+    live: bool = False
+
+
+class RecordingSource(Source):
+    """Replays the frames a recording consumed (blank images of the recorded size; the pose comes
+    from :class:`~physhmr.runtime.stages.RecordedPoseStage`)."""
+
+    def __init__(self, rec):
+        super().__init__(fps=None)
+        self.rec = rec
+        self.rows = list(recmod.recorded_frames(rec))
+
+    def _raw(self):
+        blank = {}
+        for i in self.rows:
+            w, h = (int(v) for v in self.rec["image_size"][i])
+            img = blank.setdefault((w, h), np.zeros((h, w, 3), np.uint8))
+            yield Frame(img, float(self.rec["frame_time"][i]), int(self.rec["frame_index"][i]), source_index=i)
+        self._end(f"{self.rec.path}: end of recording after {len(self.rows)} frames")
+
+
+def open_source(spec: str, cfg: PipelineConfig) -> OpenedSource:
+    """``webcam:N`` | ``oak`` | a video file | an image folder | a ``run.npz`` recording."""
+    from physhmr.runtime.sources import ImageFolderSource, VideoFileSource, WebcamSource
+    from physhmr.runtime.stages import RecordedPoseStage
+    s = str(spec)
+    try:
+        if s.startswith("webcam:") or s == "webcam":
+            idx = s.split(":", 1)[1] if ":" in s else "0"
+            if not idx.isdigit():
+                raise PipelineError(f"source {s!r}: webcam index must be a number (webcam:0)")
+            return OpenedSource(WebcamSource(int(idx)), f"webcam {idx}", live=True)
+        if s == "oak":
+            from physhmr.drivers.oak import OakSource, OakUnavailable
+            try:
+                return OpenedSource(OakSource(), "OAK camera", live=True)
+            except OakUnavailable as exc:
+                raise PipelineError(f"source 'oak': {exc}") from None
+        p = Path(s)
+        if p.suffix.lower() == ".npz":
+            try:
+                rec = recmod.load_recording(p)
+            except recmod.RecordingError as exc:
+                raise PipelineError(str(exc)) from None
+            cam = None
+            ok = np.nonzero(np.isfinite(rec["camera_T"][:, 0, 0]))[0]
+            if len(ok):
+                i = ok[0]
+                cam = fixed_camera(rec["camera_K"][i], rec["camera_T"][i], tuple(rec["image_size"][i]), "recording")
+            src = RecordingSource(rec)
+            return OpenedSource(src, f"recording {p} ({len(src.rows)} frames)", RecordedPoseStage(rec), cam,
+                                frames=len(src.rows))
+        if p.is_dir():
+            src = ImageFolderSource(p)
+            return OpenedSource(src, f"images {p}", frames=len(src.files))
+        if p.is_file():
+            src = VideoFileSource(p, realtime=cfg.realtime)
+            return OpenedSource(src, f"video {p}", frames=src.frame_count if src.frame_count > 0 else None)
+    except SourceError as exc:
+        raise PipelineError(str(exc)) from None
+    except FileNotFoundError as exc:
+        raise PipelineError(str(exc)) from None
+    raise PipelineError(f"unknown source {s!r}: expected webcam:N, oak, a video file, an image folder "
+                        "or a run.npz recording (no such file or folder)")
+
+
+# ---------------------------------------------------------------------------------- loop
+
+@dataclass
+class Item:
+    frame: Frame
+    pose: PoseResult
+    capture_wall: float
+    pose_ms: float
+
+
+class Latest:
+    """A one-slot mailbox: put overwrites (counting a drop if unread), get takes the newest."""
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self._item = None
+        self._fresh = False
+        self.drops = 0
+        self.closed = False
+
+    def put(self, item) -> None:
+        with self._cv:
+            if self._fresh:
+                self.drops += 1
+            self._item, self._fresh = item, True
+            self._cv.notify_all()
+
+    def close(self) -> None:
+        with self._cv:
+            self.closed = True
+            self._cv.notify_all()
+
+    def get(self, timeout: float | None) -> tuple[Any, bool]:
+        """(newest item, whether it is new); waits up to ``timeout`` for a new one."""
+        with self._cv:
+            if not self._fresh and not self.closed and (timeout is None or timeout > 0):
+                self._cv.wait(timeout)
+            fresh = self._fresh
+            self._fresh = False
+            return self._item, fresh
+
+
+@dataclass
+class RunSummary:
+    source: str
+    mode: str
+    kin: str
+    timing: str
+    ticks: int = 0
+    frames: int = 0
+    wall_s: float = 0.0
+    fps: float = 0.0
+    person_ticks: int = 0
+    drops_capture: int = 0
+    drops_pose: int = 0
+    drops_render: int = 0
+    overruns: int = 0
+    schedule_skips: int = 0
+    nan_skipped: int = 0
+    resets: int = 0
+    diverged: int = 0
+    camera: str = ""
+    end_reason: str = ""
+    error: str = ""
+    latency_ms: dict = field(default_factory=dict)
+    capture_to_command_ms: dict = field(default_factory=dict)
+    plausibility: dict = field(default_factory=dict)
+    outputs: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def describe(self) -> str:
+        lat = self.latency_ms.get("tick", {})
+        c2c = self.capture_to_command_ms
+        pl = self.plausibility
+        lines = [f"{self.source}: {self.ticks} ticks from {self.frames} frames in {self.wall_s:.1f} s "
+                 f"({self.fps:.1f} ticks/s, {self.timing}), mode {self.mode}, kin {self.kin}",
+                 f"  person in {100 * self.person_ticks / max(1, self.ticks):.0f} % of ticks; camera: {self.camera}",
+                 f"  tick p50 {lat.get('p50', float('nan')):.2f} ms p99 {lat.get('p99', float('nan')):.2f} ms"
+                 + (f"; capture->command p50 {c2c['p50']:.1f} ms p99 {c2c['p99']:.1f} ms" if c2c else ""),
+                 f"  drops: capture {self.drops_capture}, pose {self.drops_pose}, render {self.drops_render}; "
+                 f"overruns {self.overruns}; NaN-skipped {self.nan_skipped}; resets {self.resets}"]
+        if pl:
+            lines.append(f"  plausibility: foot sliding {pl['fs_mm']:.2f} mm/frame, foot height var "
+                         f"{pl['hv_mm2']:.2f} mm², penetration {pl['pen_mm']:.2f} mm")
+        for k, v in self.outputs.items():
+            lines.append(f"  {k}: {v}")
+        if self.end_reason:
+            lines.append(f"  {self.end_reason}")
+        if self.error:
+            lines.append(f"  error: {self.error}")
+        return "\n".join(lines)
+
+
+class Pipeline:
+    """One run of the loop over one source.  See the module docstring."""
+
+    def __init__(self, opened: OpenedSource, config: PipelineConfig | None = None, *, pose_stage=None,
+                 kin=None, kin_factory: Callable | None = None, rig=None, encoder=None):
+        self.cfg = cfg = config or PipelineConfig()
+        if cfg.mode not in MODES:
+            raise PipelineError(f"mode {cfg.mode!r}: expected one of {', '.join(MODES)}")
+        self.opened = opened
+        self.source = opened.source
+        self.fps = PHYSICS_SPEC.control_hz
+        self.dt = PHYSICS_SPEC.control_dt
+        self.pose_stage = pose_stage or opened.pose_stage or BlazePoseStage(cfg.pose_threads, cfg.mirror)
+        self.camera = CameraStage(CameraStageConfig(Path(cfg.calib) if cfg.calib else None, cfg.hfov_deg,
+                                                    cfg.camera_frames, camera_height_m=cfg.camera_height_m),
+                                  fixed=opened.camera)
+        if cfg.calib and not Path(cfg.calib).is_file():
+            raise PipelineError(f"calibration file not found: {cfg.calib}")
+        if cfg.calib:
+            from physhmr.runtime.camera import load_intrinsics
+            try:
+                load_intrinsics(cfg.calib)
+            except ValueError as exc:
+                raise PipelineError(f"unreadable calibration file: {exc}") from None
+        self.kin = kin if kin is not None else opened.kin
+        self.kin_factory = kin_factory or estimator_kin_factory()
+        if self.kin is None and self.kin_factory is None:
+            raise PipelineError("no kinematic estimator: physhmr.runtime.kin (issue 5) is not installed and the "
+                                "source brings no reference motion")
+        self.kin_name = getattr(self.kin, "name", None) or ("reference" if self.kin is not None else "estimator")
+        self.rig = rig
+        self.encoder = encoder
+        self._setup_policies()
+        from physhmr.sim.shadow import ShadowSim
+        self.sim = ShadowSim()
+        self.fk = Kinematics(self.sim.model)
+        self.ref_state = ReferenceState()
+        self.stats = LatencyStats()
+        self.meter = PlausibilityMeter()
+        self.c2c: list[float] = []
+        self._stop = threading.Event()
+
+    # ------------------------------------------------------------------------ setup
+    def _setup_policies(self) -> None:
+        cfg = self.cfg
+        student_dir, teacher_dir = find_bundles(cfg.policy, cfg.teacher)
+        self.student = self.teacher = None
+        mode = cfg.mode
+        try:
+            if mode in ("auto", "v2a") and student_dir is not None:
+                self.student = StudentPolicy(student_dir, cfg.policy_threads)
+            if teacher_dir is not None and mode in ("auto", "track", "v2a"):
+                self.teacher = TeacherPolicy(teacher_dir, cfg.policy_threads)
+        except BundleError as exc:
+            raise PipelineError(str(exc)) from None
+        if mode == "v2a" and self.student is None:
+            raise PipelineError(f"mode v2a needs a student bundle: none at {cfg.policy or 'policies/default'}")
+        if mode == "track" and self.teacher is None:
+            raise PipelineError(f"mode track needs a teacher bundle: none at {cfg.teacher or cfg.policy or 'policies/teacher'}")
+        if mode == "auto":
+            mode = "v2a" if self.student is not None else "track" if self.teacher is not None else "kinematic"
+        if mode == "v2a" and self.encoder is None:
+            try:
+                from physhmr.runtime.encoder import CausalEncoder
+            except ImportError:
+                raise PipelineError("mode v2a needs the causal encoder (physhmr.runtime.encoder, issue 5)") from None
+            self.encoder = CausalEncoder(self.student.bundle)
+        self.mode = mode
+
+    # ------------------------------------------------------------------------ producers
+    def _replay_producer(self, q: queue.Queue) -> None:
+        n = 0
+        try:
+            for frame in self.source:
+                if self._stop.is_set():
+                    break
+                cap = time.monotonic()
+                t0 = time.perf_counter()
+                pose = self.pose_stage.process(frame)
+                ms = (time.perf_counter() - t0) * 1e3
+                while not self._stop.is_set():
+                    try:
+                        q.put(Item(frame, pose, cap, ms), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                n += 1
+                if self.cfg.max_frames and n >= self.cfg.max_frames:
+                    break
+        except BaseException as exc:  # handed to the loop: it closes the outputs and reports it
+            self._producer_error = exc
+        finally:
+            while True:
+                try:
+                    q.put(None, timeout=0.1)
+                    break
+                except queue.Full:
+                    if self._stop.is_set():
+                        break
+
+    def _capture(self, slot: Latest) -> None:
+        n = 0
+        try:
+            for frame in self.source:
+                if self._stop.is_set():
+                    break
+                slot.put((frame, time.monotonic()))
+                n += 1
+                if self.cfg.max_frames and n >= self.cfg.max_frames:
+                    break
+        except BaseException as exc:
+            self._producer_error = exc
+        finally:
+            slot.close()
+
+    def _pose_worker(self, frames: Latest, out: Latest) -> None:
+        try:
+            while not self._stop.is_set():
+                item, fresh = frames.get(0.1)
+                if not fresh:
+                    if frames.closed:
+                        break
+                    continue
+                frame, cap = item
+                t0 = time.perf_counter()
+                pose = self.pose_stage.process(frame)
+                out.put(Item(frame, pose, cap, (time.perf_counter() - t0) * 1e3))
+        except BaseException as exc:
+            self._producer_error = exc
+        finally:
+            out.close()
+
+    # ------------------------------------------------------------------------ run
+    def run(self) -> RunSummary:
+        cfg = self.cfg
+        self.summary = s = RunSummary(self.opened.description, self.mode, self.kin_name,
+                                      "realtime" if cfg.realtime else "replay")
+        self._producer_error: BaseException | None = None
+        self._open_outputs()
+        self._init_state()
+        t_start = time.monotonic()
+        interrupted = None
+        try:
+            if cfg.realtime:
+                self._run_realtime()
+            else:
+                self._run_replay()
+        except KeyboardInterrupt as exc:
+            interrupted = exc
+            s.end_reason = "interrupted (Ctrl-C)"
+        finally:
+            self._stop.set()
+            s.wall_s = time.monotonic() - t_start
+            self._finish(s)
+        if interrupted is not None:
+            raise interrupted
+        return s
+
+    def _run_replay(self) -> None:
+        q: queue.Queue = queue.Queue(maxsize=2)
+        th = threading.Thread(target=self._replay_producer, args=(q,), name="physhmr-pose", daemon=True)
+        th.start()
+        bar = self._bar(self.opened.frames if not self.cfg.max_frames else
+                        min(self.cfg.max_frames, self.opened.frames or self.cfg.max_frames))
+        try:
+            while True:
+                item = q.get()
+                if item is None:
+                    break
+                self._tick(item, True, time.monotonic(), None)
+                if bar is not None:
+                    bar.update(1)
+                    self._bar_status(bar)
+        finally:
+            self._stop.set()
+            th.join(timeout=5.0)
+            if bar is not None:
+                bar.close()
+
+    def _run_realtime(self) -> None:
+        frames, results = Latest(), Latest()
+        cap = threading.Thread(target=self._capture, args=(frames,), name="physhmr-capture", daemon=True)
+        pw = threading.Thread(target=self._pose_worker, args=(frames, results), name="physhmr-pose", daemon=True)
+        cap.start()
+        pw.start()
+        self._frames_slot, self._results_slot = frames, results
+        period = self.dt
+        bar = self._bar(None)
+        last: Item | None = None
+        t0 = None
+        k = 0
+        try:
+            while True:
+                if t0 is None:  # wait for the first pose result; the schedule starts there
+                    item, fresh = results.get(0.5)
+                    if not fresh:
+                        if results.closed:
+                            break
+                        continue
+                    t0 = time.monotonic()
+                else:
+                    slot = t0 + k * period
+                    wait = slot - time.monotonic()
+                    if wait > 0:
+                        time.sleep(wait)
+                    item, fresh = results.get(0.0)
+                    if not fresh:
+                        if results.closed:
+                            break
+                        item = last
+                slot = t0 + k * period
+                last = item
+                self._tick(item, fresh, time.monotonic(), slot + period)
+                end = time.monotonic()
+                if end > slot + period:
+                    self.summary.overruns += 1
+                behind = int((end - slot) // period)
+                if behind > 1:  # jump the schedule: latency never accumulates
+                    self.summary.schedule_skips += behind - 1
+                    k += behind
+                else:
+                    k += 1
+                if bar is not None:
+                    bar.update(1)
+                    self._bar_status(bar)
+        finally:
+            self._stop.set()
+            cap.join(timeout=2.0)
+            pw.join(timeout=5.0)
+            self.summary.drops_capture = frames.drops
+            self.summary.drops_pose = results.drops
+            if bar is not None:
+                bar.close()
+
+    def _bar(self, total):
+        if not self.cfg.progress:
+            return None
+        from tqdm import tqdm
+        self._bar_last = 0.0
+        return tqdm(total=total, unit="tick", desc=self.mode, dynamic_ncols=True, leave=False)
+
+    def _bar_status(self, bar) -> None:
+        now = time.monotonic()
+        if now - self._bar_last < self.cfg.status_every_s:
+            return
+        self._bar_last = now
+        lat = self.stats.samples.get("tick", [])
+        c2c = self.c2c[-90:]
+        pl = self.meter.history[-1] if self.meter.history else {}
+        bar.set_postfix_str(
+            f"person {'yes' if self._person else 'no '} | tick p50 {np.percentile(lat[-90:], 50):.1f} "
+            f"p99 {np.percentile(lat[-90:], 99):.1f} ms"
+            + (f" | lat p50 {np.percentile(c2c, 50):.0f} p99 {np.percentile(c2c, 99):.0f} ms" if c2c else "")
+            + (f" | FS {pl.get('fs_mm') or 0:.1f} mm pen {pl.get('pen_mm') or 0:.1f} mm" if pl else ""), refresh=False)
+
+    # ------------------------------------------------------------------------ state
+    def _init_state(self) -> None:
+        self.sim.standing()
+        self._targets = self.sim.hinge_pos[0].copy()
+        self._person = False
+        self._lost_ticks = 10 ** 6
+        self._found_ticks = 0
+        self._kin: KinState | None = None
+        self._kin_hist: list[tuple[float, Pose]] = []
+        self._kin_obj = self.kin
+        self._out_blend: tuple[np.ndarray, int] | None = None  # (pre-reset qpos, ticks left)
+        self._tick_index = 0
+        self._frames = 0
+        self._last_frame_index = -1
+        self._render_ms = 0.0
+        self._avatar_img = None
+        self._warned: set[str] = set()
+        self._ref_prev: Pose | None = None
+        self._nan_last_log = -1e9
+        self._enc_out = None
+        self._last_out = None
+
+    def _current_pose(self) -> Pose:
+        q = self.sim.qpos[0]
+        return Pose(q[ROOT_POS].copy(), q[ROOT_QUAT].copy(), q[HINGE_QPOS].copy())
+
+    def _warn_once(self, key: str, msg: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning(msg)
+
+    # ------------------------------------------------------------------------ tick
+    def _tick(self, item: Item, fresh: bool, t_tick: float, deadline: float | None) -> None:
+        s = self.summary
+        tp = time.perf_counter
+        t_a = tp()
+        flags = 0
+        frame, pose = item.frame, item.pose
+        if fresh:
+            s.frames += 1
+            self.stats.add("pose", item.pose_ms)
+        age_ms = (t_tick - item.capture_wall) * 1e3
+        # camera
+        t0 = tp()
+        cam = self.camera.update(frame, pose) if fresh else self.camera.model
+        self.stats.add("camera", (tp() - t0) * 1e3)
+        if cam is None:
+            flags |= recmod.FLAG_CAMERA_PENDING
+        # kin (once per new pose result)
+        t0 = tp()
+        nan_skip = False
+        if fresh and cam is not None:
+            if self._kin_obj is None:
+                self._kin_obj = self.kin_factory(cam)
+            try:
+                enc_out = None
+                if self.encoder is not None and pose.found:
+                    enc_out = self.encoder.step(pose, cam, frame.timestamp)
+                k = as_kin_state(self._kin_obj.update(pose, frame.timestamp, enc_out))
+                if k.valid and not kin_finite(k):
+                    raise NonFiniteOutput("kin: non-finite pose")
+                self._enc_out = enc_out
+                self._kin = k
+                if k.valid:
+                    self._kin_hist = (self._kin_hist + [(frame.timestamp, Pose(k.root_pos, k.root_quat, k.hinges))])[-2:]
+            except NonFiniteOutput as exc:
+                nan_skip = True
+                self._nan(str(exc))
+        self.stats.add("kin", (tp() - t0) * 1e3)
+        person = bool(cam is not None and pose.found and self._kin is not None and self._kin.valid and not nan_skip)
+        if fresh or cam is None:
+            self._person = person
+        person = self._person
+        if person:
+            self._found_ticks += 1
+            self._lost_ticks = 0
+        else:
+            self._lost_ticks += 1
+            self._found_ticks = 0
+        # policy + sim
+        t0 = tp()
+        mode_code = recmod.MODE_CODES[self.mode]
+        reset = False
+        if nan_skip:
+            flags |= recmod.FLAG_NAN_SKIPPED
+            if self.mode != "kinematic":
+                self.sim.step1(self._targets)  # hold the last PD targets
+            t_pol = t_sim = 0.0
+        elif self.mode == "kinematic":
+            t_pol = 0.0
+            t1 = tp()
+            if person:
+                kp = self._kin_hist[-1][1]
+                self.sim.reset_pose(kp.root_pos, kp.root_quat, kp.hinges)
+            elif self._lost_ticks > self.cfg.no_person_ticks:
+                flags |= recmod.FLAG_NO_PERSON
+            t_sim = (tp() - t1) * 1e3
+        else:
+            t_pol, t_sim, flags2, mode_code, reset = self._physics_tick(person, pose, cam)
+            flags |= flags2
+        self.stats.add("policy", t_pol)
+        self.stats.add("sim", t_sim)
+        if reset:
+            flags |= recmod.FLAG_RESET
+        # output state (blended after a reset)
+        qpos = self.sim.qpos[0]
+        bpos, bquat, sites = self.sim.body_pos[0], self.sim.body_quat[0], self.sim.site_pos[0]
+        if self._out_blend is not None:
+            pre, left = self._out_blend
+            w = 1.0 - left / (self.cfg.blend_ticks + 1)
+            a = Pose(pre[ROOT_POS], pre[ROOT_QUAT], pre[HINGE_QPOS])
+            b = Pose(qpos[ROOT_POS], qpos[ROOT_QUAT], qpos[HINGE_QPOS])
+            m = blend_pose(a, b, w)
+            qpos = np.concatenate([m.root_pos, m.root_quat, m.hinges])
+            bp, bq, st = self.fk(m.root_pos[None], m.root_quat[None], m.hinges[None])
+            bpos, bquat, sites = bp[0], bq[0], st[0]
+            flags |= recmod.FLAG_BLENDING
+            self._out_blend = (pre, left - 1) if left > 1 else None
+        t_cmd = time.monotonic()
+        if fresh:
+            self.c2c.append((t_cmd - item.capture_wall) * 1e3)
+        # outputs
+        t0 = tp()
+        self._outputs_tick(frame, pose, cam, qpos, bpos, bquat, sites, person, flags, mode_code, fresh)
+        self.stats.add("output", (tp() - t0) * 1e3)
+        # rendering: lowest priority
+        self._render_tick(frame, pose, cam, sites, person, deadline)
+        s.ticks += 1
+        s.person_ticks += int(person)
+        self._tick_index += 1
+        tick_ms = (tp() - t_a) * 1e3
+        self.stats.add("tick", tick_ms)
+        if self.telemetry is not None:
+            self.telemetry.write({
+                "tick": self._tick_index - 1, "t": round((self._tick_index - 1) * self.dt, 4),
+                "frame": frame.index, "new_frame": fresh, "age_ms": round(age_ms, 2), "person": person,
+                "mode": self.mode, "lat_ms": {k: round(v[-1], 3) for k, v in self.stats.samples.items()},
+                "drops": {"capture": getattr(getattr(self, "_frames_slot", None), "drops", 0),
+                          "pose": getattr(getattr(self, "_results_slot", None), "drops", 0),
+                          "render": s.drops_render},
+                "overruns": s.overruns, "skipped": s.nan_skipped, "resets": s.resets,
+                "plaus": self._plaus, "flags": [n for b, n in recmod.FLAG_NAMES.items() if flags & b]})
+
+    def _nan(self, msg: str) -> None:
+        self.summary.nan_skipped += 1
+        now = time.monotonic()
+        if now - self._nan_last_log > 1.0:
+            log.warning("tick %d skipped: %s (%d so far); the avatar holds", self._tick_index, msg,
+                        self.summary.nan_skipped)
+            self._nan_last_log = now
+
+    def _physics_tick(self, person: bool, pose: PoseResult, cam) -> tuple[float, float, int, int, bool]:
+        """One control step of track / v2a mode with recovery. Returns (policy ms, sim ms, flags, mode, reset)."""
+        tp = time.perf_counter
+        flags = 0
+        cur = self._current_pose()
+        mode_code = recmod.MODE_CODES[self.mode]
+        use_student = self.mode == "v2a" and person
+        # reference for the teacher: Kin extrapolated to t+1, standing when nobody is there
+        standing = self._lost_ticks > self.cfg.no_person_ticks or not self._kin_hist
+        if standing:
+            flags |= recmod.FLAG_NO_PERSON
+            mode_code = recmod.MODE_CODES["standing"]
+            base = self._ref_prev if self._ref_prev is not None else standing_pose(cur)
+            nxt = standing_pose(base)
+            cur_ref = standing_pose(base)
+        else:
+            if len(self._kin_hist) == 2:
+                (ta, pa), (tb, pb) = self._kin_hist
+                span = max(tb - ta, 1e-3)
+                cur_ref = pb
+                nxt = extrapolate(pa, pb, self.dt / span)
+            else:
+                cur_ref = nxt = self._kin_hist[-1][1]
+            if self._found_ticks <= self.cfg.blend_ticks and self._ref_prev is not None:
+                w = self._found_ticks / (self.cfg.blend_ticks + 1)  # resume smoothly from standing
+                nxt = blend_pose(standing_pose(self._ref_prev), nxt, w)
+                cur_ref = blend_pose(standing_pose(self._ref_prev), cur_ref, w)
+        t0 = tp()
+        try:
+            sim_state = BodyState.from_sim(self.sim)
+            if use_student:
+                feat, root_next = self._enc_out.feature, self._enc_out.root_rot_world
+                fields_ = student_fields(sim_state, self.sim.site_pos[0], feat, root_next, pose, cam)
+                targets = self.student.targets(fields_)
+            elif self.teacher is not None:
+                ref = self.ref_state(cur_ref, nxt, self.dt)
+                targets = self.teacher.targets(sim_state, ref, nxt.hinges, (nxt.hinges - cur_ref.hinges) / self.dt)
+            else:
+                self._warn_once("pd", "no teacher bundle: holding PD targets on the reference (no policy)")
+                targets = nxt.hinges.copy()
+            check_finite("PD targets", targets)
+        except NonFiniteOutput as exc:
+            self._nan(str(exc))
+            t_pol = (tp() - t0) * 1e3
+            t1 = tp()
+            self.sim.step1(self._targets)
+            return t_pol, (tp() - t1) * 1e3, flags | recmod.FLAG_NAN_SKIPPED, mode_code, False
+        t_pol = (tp() - t0) * 1e3
+        if not standing:
+            self._ref_prev = nxt.copy()
+        elif self._ref_prev is None:
+            self._ref_prev = standing_pose(cur)
+        t1 = tp()
+        self._targets = targets
+        diverged = self.sim.step1(targets)
+        reset = False
+        if diverged or bool(self.sim.fallen()[0]):
+            if diverged:
+                flags |= recmod.FLAG_DIVERGED
+                self.summary.diverged += 1
+            self._reset_to(nxt if not standing else standing_pose(cur), cur)
+            reset = True
+        return t_pol, (tp() - t1) * 1e3, flags, mode_code, reset
+
+    def _reset_to(self, target: Pose, before: Pose) -> None:
+        """Teleport to ``target`` lifted clear of the floor; the output blends from ``before``."""
+        _, _, sites = self.fk(target.root_pos[None], target.root_quat[None], target.hinges[None])
+        lift = max(0.0, self.cfg.reset_lift + 0.012 - float(sites[0, :, 2].min()))
+        pos = target.root_pos + np.array([0.0, 0.0, lift])
+        hinges = np.clip(target.hinges, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
+        self.sim.reset_pose(pos, target.root_quat, hinges)
+        self._targets = hinges.copy()
+        self._out_blend = (np.concatenate([before.root_pos, before.root_quat, before.hinges]), self.cfg.blend_ticks)
+        self.summary.resets += 1
+        self.meter.reset()
+        log.info("tick %d: fall/divergence reset to the Kin pose (lifted %.3f m)", self._tick_index, lift)
+
+    # ------------------------------------------------------------------------ outputs
+    def _open_outputs(self) -> None:
+        cfg = self.cfg
+        self.recorder = self.telemetry = self.vmc = self.video = self.avatar = self.viewer = None
+        try:
+            if cfg.record:
+                meta = {"source": self.opened.description, "mode": self.mode, "kin": self.kin_name,
+                        "timing": "realtime" if cfg.realtime else "replay",
+                        "student": str(self.student.bundle.folder) if self.student else None,
+                        "teacher": str(self.teacher.bundle.folder) if self.teacher else None,
+                        "mirror": cfg.mirror, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
+                self.recorder = recmod.Recorder(cfg.record, meta, self.fps)
+            if cfg.telemetry:
+                self.telemetry = TelemetryWriter(cfg.telemetry)
+            if cfg.vmc:
+                from physhmr.runtime.vmc import VmcSender
+                self.vmc = VmcSender.from_spec(cfg.vmc)
+            if cfg.out:
+                from physhmr.runtime.render import VideoOut
+                self.video = VideoOut(cfg.out, self.fps)
+            if cfg.out and cfg.render_avatar or cfg.view:
+                import mujoco
+                self._render_data = mujoco.MjData(self.sim.model)
+            if cfg.out and cfg.render_avatar:
+                from physhmr.runtime.render import AvatarRenderer
+                self.avatar = AvatarRenderer(self.sim.model, cfg.render_height, cfg.render_height)
+            if cfg.view:
+                from physhmr.runtime.render import display_available
+                if display_available():
+                    import mujoco.viewer
+                    self.viewer = mujoco.viewer.launch_passive(self.sim.model, self._render_data)
+                else:
+                    log.warning("--view: no display (DISPLAY/WAYLAND_DISPLAY unset); use --out for an offscreen overlay")
+        except (OSError, ValueError, RuntimeError) as exc:
+            self._close_outputs()
+            raise PipelineError(str(exc)) from None
+        self._plaus = {}
+
+    def _outputs_tick(self, frame, pose, cam, qpos, bpos, bquat, sites, person, flags, mode_code, fresh) -> None:
+        self._plaus = self.meter.update(bpos)
+        t = (self._tick_index) * self.dt
+        if self.recorder is not None:
+            k = self._kin
+            nan3 = np.full(3, np.nan)
+            self.recorder.append(
+                tick=self._tick_index, frame_index=frame.index, frame_time=frame.timestamp, new_frame=fresh,
+                qpos=qpos, body_pos=bpos, body_quat=bquat, site_pos=sites, pose_found=pose.found,
+                keypoints_px=pose.landmarks_px, keypoints_conf=pose.confidence, keypoints_world=pose.world,
+                person=person, kin_root_pos=k.root_pos if k else nan3, kin_root_quat=k.root_quat if k else np.full(4, np.nan),
+                kin_hinges=k.hinges if k else np.full(sk.NUM_HINGES, np.nan), mode=mode_code, flags=flags,
+                camera_K=cam.K if cam else np.full((3, 3), np.nan),
+                camera_T=cam.T_hat_c2w if cam else np.full((4, 4), np.nan),
+                image_size=(frame.image.shape[1], frame.image.shape[0]))
+        if self.vmc is not None:
+            self.vmc.send(bpos, bquat, t)
+        if self.rig is not None:
+            from physhmr.drivers.retarget import HumanoidFrame
+            self.rig.update(HumanoidFrame(qpos[HINGE_QPOS], bpos, bquat, t, holding=not person,
+                                          resetting=bool(flags & (recmod.FLAG_RESET | recmod.FLAG_BLENDING))))
+        self._last_out = (qpos, sites)
+
+    def _render_tick(self, frame, pose, cam, sites, person, deadline) -> None:
+        if self.video is None and self.viewer is None:
+            return
+        import mujoco
+        qpos = self._last_out[0]
+        if deadline is not None:  # real time: render only with slack
+            slack_ms = (deadline - time.monotonic()) * 1e3
+            if slack_ms < 1.5 * self._render_ms + 2.0:
+                self.summary.drops_render += 1
+                if self.video is not None and self._avatar_img is not None:
+                    self._write_overlay(frame, pose, cam, sites, person)
+                return
+        t0 = time.perf_counter()
+        d = self._render_data
+        d.qpos[:] = qpos
+        mujoco.mj_kinematics(self.sim.model, d)
+        if self.avatar is not None:
+            self._avatar_img = self.avatar.render(d)
+        if self.viewer is not None and self.viewer.is_running():
+            self.viewer.sync()
+        if self.video is not None:
+            self._write_overlay(frame, pose, cam, sites, person)
+        ms = (time.perf_counter() - t0) * 1e3
+        self._render_ms = 0.8 * self._render_ms + 0.2 * ms if self._render_ms else ms
+        self.stats.add("render", ms)
+
+    def _write_overlay(self, frame, pose, cam, sites, person) -> None:
+        import cv2
+        from physhmr.runtime.render import draw_input, side_by_side
+        img = cv2.flip(frame.image, 1) if self.cfg.mirror else frame.image
+        status = f"{self.mode} | t {self._tick_index * self.dt:5.2f} s | {'person' if person else 'no person'}"
+        left = draw_input(img, pose.landmarks_px if pose.found else None, pose.confidence, sites,
+                          cam.K if cam else None, cam.T_hat_c2w if cam else None, status)
+        self.video.write(side_by_side(left, self._avatar_img, self.cfg.render_height))
+
+    def _close_outputs(self, summary: dict | None = None) -> None:
+        for name in ("recorder", "telemetry"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                try:
+                    obj.close(summary)
+                except Exception as exc:  # keep closing the rest
+                    log.error("closing %s: %s", name, exc)
+        for name in ("vmc", "video", "avatar"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                obj.close()
+        if getattr(self, "viewer", None) is not None:
+            self.viewer.close()
+        if self.rig is not None:
+            try:
+                self.rig.close()  # safe state: torque off / damping
+            except Exception as exc:
+                log.error("closing the rig: %s", exc)
+
+    def _finish(self, s: RunSummary) -> None:
+        s.fps = s.ticks / s.wall_s if s.wall_s > 0 else 0.0
+        s.latency_ms = self.stats.table()
+        if self.c2c:
+            a = np.asarray(self.c2c)
+            s.capture_to_command_ms = {"p50": round(float(np.percentile(a, 50)), 2),
+                                       "p99": round(float(np.percentile(a, 99)), 2), "n": len(a)}
+        s.plausibility = self.meter.summary()
+        s.camera = self.camera.how
+        if not s.end_reason:
+            s.end_reason = self.source.end_reason or ""
+        if self._producer_error is not None:
+            err = self._producer_error
+            s.error = f"{type(err).__name__}: {err}"
+            log.error("source/pose stage failed: %s", s.error)
+        for key, obj in (("recording", self.recorder), ("telemetry", self.telemetry), ("overlay", self.video)):
+            if obj is not None:
+                s.outputs[key] = str(obj.path)
+        self.source.close()
+        self._close_outputs(s.to_dict())

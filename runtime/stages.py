@@ -1,0 +1,423 @@
+"""Pluggable stages of the runtime loop: pose, camera, kinematics, policies.
+
+Every stage is a small class with one call per tick, so the loop (``pipeline.py``) does not care
+which implementation runs:
+
+* pose:   :class:`BlazePoseStage` (BlazePose on onnxruntime), :class:`SyntheticPoseStage` (the exact
+          keypoints of a :class:`~physhmr.runtime.sources.SyntheticSource`), :class:`RecordedPoseStage`
+          (the keypoint stream of a ``run.npz`` recording).
+* camera: :class:`CameraStage` (fixed camera, or the static-camera estimate of ``camera.py`` over the
+          first frames, with a level default camera if no standing person shows up).
+* kin:    ``physhmr.runtime.kin.KinematicEstimator`` when installed (issue 5), or a
+          :class:`ReferenceKin` that plays a known motion clip (synthetic inputs whose truth is known:
+          tests and the demo before the estimator exists; always labelled "reference" in reports).
+* policy: :class:`TeacherPolicy` (residual tracking of a reference, the ``track`` mode and the
+          no-person recovery), :class:`StudentPolicy` (the ``v2a`` bundle).
+
+Policies read their contract from the bundle manifest and fail loudly when it is missing; their
+observation buffers are preallocated float32 and laid out by ``sim/obs_spec.py`` names.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from physhmr.policies.bundle import Bundle, BundleError, load_bundle
+from physhmr.runtime.camera import (CameraModel, CameraPose, Intrinsics, StaticCameraConfig, StaticCameraEstimator,
+                                    resolve_intrinsics)
+from physhmr.runtime.pose import LANDMARK_INDEX, NUM_LANDMARKS, PoseConfig, PoseEstimator, PoseResult
+from physhmr.runtime.sources import Frame, SyntheticSource
+from physhmr.sim import obs_spec
+from physhmr.sim import rotations as rot
+from physhmr.sim import skeleton as sk
+from physhmr.sim.observations import BodyState, self_obs, teacher_obs
+
+log = logging.getLogger("physhmr.runtime")
+
+POLICIES_DIR = Path(__file__).resolve().parent.parent / "policies"
+DEFAULT_STUDENT = POLICIES_DIR / "default"
+DEFAULT_TEACHER = POLICIES_DIR / "teacher"
+FF = sk.HINGE_KD / sk.HINGE_KP  # velocity feed-forward of the PD law in position-actuator form
+
+
+# ------------------------------------------------------------------------------------ pose
+
+class BlazePoseStage:
+    """BlazePose (``pose.PoseEstimator``) on each frame."""
+
+    name = "blazepose"
+
+    def __init__(self, threads: int = 1, mirror: bool = False, smoothing: bool = False):
+        self.estimator = PoseEstimator(PoseConfig(threads=threads, mirror=mirror, smoothing=smoothing))
+        self.mirror = mirror
+
+    def process(self, frame: Frame) -> PoseResult:
+        return self.estimator.process(frame.image, frame.timestamp)
+
+
+class SyntheticPoseStage:
+    """The exact pose of a synthetic source: its projected sites as landmarks, confidence 1 where
+    visible, world landmarks hip-centred in camera axes (what BlazePose reports), optional noise."""
+
+    name = "synthetic"
+
+    def __init__(self, source: SyntheticSource, noise_px: float = 0.0, seed: int = 0):
+        self.source = source
+        self.noise_px = noise_px
+        self.rng = np.random.default_rng(seed)
+        names = list(source.site_names)
+        self.index = np.array([LANDMARK_INDEX[n] for n in names])
+        self.hips = [names.index("left_hip"), names.index("right_hip")]
+        self.R_w2c = source.camera.T_c2w[:3, :3].T
+
+    def process(self, frame: Frame) -> PoseResult:
+        t = frame.source_index
+        px = np.zeros((NUM_LANDMARKS, 2), np.float32)
+        conf = np.zeros(NUM_LANDMARKS, np.float32)
+        world = np.zeros((NUM_LANDMARKS, 3), np.float32)
+        kp = np.asarray(frame.keypoints_px, np.float64)
+        if self.noise_px:
+            kp = kp + self.rng.normal(0.0, self.noise_px, kp.shape)
+        vis = np.asarray(frame.keypoints_visible, bool)
+        px[self.index] = kp
+        conf[self.index] = vis.astype(np.float32)
+        pos = self.source.site_positions[t]
+        world[self.index] = (pos - pos[self.hips].mean(0)) @ self.R_w2c.T
+        found = int(vis.sum()) >= 8
+        box = np.concatenate([kp[vis].min(0), kp[vis].max(0)]).astype(np.float32) if vis.any() else np.zeros(4, np.float32)
+        return PoseResult(found, px, np.zeros(NUM_LANDMARKS, np.float32), conf, conf.copy(), world, box,
+                          1.0 if found else 0.0, None, False, {"total": 0.0})
+
+
+class RecordedPoseStage:
+    """The pose stream of a recording (``--source run.npz``), row by row (``Frame.source_index``)."""
+
+    name = "recorded"
+
+    def __init__(self, recording):
+        self.rec = recording
+
+    def process(self, frame: Frame) -> PoseResult:
+        r, i = self.rec, frame.source_index
+        px = r["keypoints_px"][i]
+        conf = r["keypoints_conf"][i]
+        found = bool(r["pose_found"][i])
+        box = np.concatenate([px.min(0), px.max(0)]).astype(np.float32)
+        return PoseResult(found, px.copy(), np.zeros(NUM_LANDMARKS, np.float32), conf.copy(), conf.copy(),
+                          r["keypoints_world"][i].copy(), box, 1.0 if found else 0.0, None, False, {"total": 0.0})
+
+
+# ---------------------------------------------------------------------------------- camera
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """4 x 4 camera-to-world (OpenCV axes: x right, y down, z forward) looking from eye at target."""
+    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: view direction parallel to up")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def fixed_camera(K: np.ndarray, T_c2w: np.ndarray, size: tuple[int, int], source: str = "known") -> CameraModel:
+    """A CameraModel for a camera whose pose is known (virtual cameras, recordings)."""
+    K = np.asarray(K, np.float64)
+    T = np.asarray(T_c2w, np.float64)
+    intr = Intrinsics(int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], source=source)
+    g = T[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    pose = CameraPose(T.copy(), T.copy(), "humanoid", 1.0, float(T[2, 3]), g, 0, False, 0.0)
+    return CameraModel(intr, pose)
+
+
+@dataclass
+class CameraStageConfig:
+    calib: Path | None = None
+    hfov_deg: float = 60.0
+    max_frames: int = 90
+    """Frames of a standing person tried for the static estimate before the default camera is used."""
+    default_height: float = 1.2
+    default_distance: float = 3.5
+    camera_height_m: float | None = None
+
+
+class CameraStage:
+    """Produces the CameraModel: fixed, or estimated from the first frames (static camera)."""
+
+    def __init__(self, config: CameraStageConfig | None = None, fixed: CameraModel | None = None):
+        self.config = config or CameraStageConfig()
+        self.model: CameraModel | None = fixed
+        self.intrinsics: Intrinsics | None = fixed.intrinsics if fixed else None
+        self.estimator: StaticCameraEstimator | None = None
+        self.seen = 0
+        self.how = "fixed" if fixed else "pending"
+
+    @property
+    def ready(self) -> bool:
+        return self.model is not None
+
+    def update(self, frame: Frame, pose: PoseResult) -> CameraModel | None:
+        if self.model is not None:
+            return self.model
+        h, w = frame.image.shape[:2]
+        if self.intrinsics is None:
+            self.intrinsics = resolve_intrinsics(w, h, self.config.calib, self.config.hfov_deg, frame.K)
+            self.estimator = StaticCameraEstimator(self.intrinsics.K, StaticCameraConfig(
+                camera_height_m=self.config.camera_height_m))
+        self.seen += 1
+        if pose.found:
+            px = self.intrinsics.undistort_points(pose.landmarks_px)
+            self.estimator.add(px, pose.confidence, pose.world, frame.timestamp, frame.imu_rotation)
+        if self.estimator.ready():
+            self._finish("static estimate")
+        elif self.seen >= self.config.max_frames:
+            if self.estimator.frames >= self.estimator.config.min_frames:
+                self._finish("static estimate (short)")
+            else:
+                T = look_at([-self.config.default_distance, 0.0, self.config.default_height], [0.0, 0.0, self.config.default_height])
+                self.model = fixed_camera(self.intrinsics.K, T, (w, h), self.intrinsics.source)
+                self.model.intrinsics = self.intrinsics
+                self.how = "default (no standing person in the first frames)"
+                log.warning("camera: no standing person in the first %d frames; using a level camera %.1f m high",
+                            self.seen, self.config.default_height)
+        return self.model
+
+    def _finish(self, how: str) -> None:
+        try:
+            pose = self.estimator.estimate()
+        except RuntimeError as exc:
+            log.warning("camera: static estimate failed (%s); using the default camera", exc)
+            T = look_at([-self.config.default_distance, 0.0, self.config.default_height], [0.0, 0.0, self.config.default_height])
+            self.model = fixed_camera(self.intrinsics.K, T, (self.intrinsics.width, self.intrinsics.height))
+            self.model.intrinsics = self.intrinsics
+            self.how = f"default ({exc})"
+            return
+        self.model = CameraModel(self.intrinsics, pose)
+        self.how = how
+        log.info(pose.describe())
+
+
+# ------------------------------------------------------------------------------------- kin
+
+@dataclass
+class KinState:
+    """The kinematic estimate the loop consumes (the fields of runtime/kin.py's KinFrame)."""
+
+    root_pos: np.ndarray
+    root_quat: np.ndarray
+    hinges: np.ndarray
+    valid: bool
+    confidence: float = 1.0
+
+
+class ReferenceKin:
+    """Kin that plays a known motion clip: the frame at ``timestamp * clip.fps``, valid while the
+    pose stage sees a person.  For synthetic inputs whose truth is known (tests, the demo before
+    the kinematic estimator of issue 5 exists); reports always call it "reference"."""
+
+    name = "reference"
+
+    def __init__(self, clip):
+        self.clip = clip
+
+    def update(self, pose_result, timestamp: float, encoder_out=None) -> KinState:
+        i = int(np.clip(round(timestamp * self.clip.fps), 0, self.clip.num_frames - 1))
+        c = self.clip
+        return KinState(c.root_pos[i].copy(), c.root_quat[i].copy(), c.hinges[i].copy(), bool(pose_result.found),
+                        1.0 if pose_result.found else 0.0)
+
+
+def estimator_kin_factory():
+    """A factory camera -> Kin from ``physhmr.runtime.kin`` (issue 5), or None if not installed."""
+    try:
+        from physhmr.runtime import kin as kin_mod  # noqa: F401
+    except ImportError:
+        return None
+
+    def make(camera: CameraModel):
+        return kin_mod.KinematicEstimator(camera)
+    return make
+
+
+def as_kin_state(k) -> KinState:
+    return KinState(np.asarray(k.root_pos, np.float64).reshape(3), np.asarray(k.root_quat, np.float64).reshape(4),
+                    np.asarray(k.hinges, np.float64).reshape(sk.NUM_HINGES), bool(k.valid),
+                    float(getattr(k, "confidence", 1.0)))
+
+
+def kin_finite(k: KinState) -> bool:
+    return bool(np.isfinite(k.root_pos).all() and np.isfinite(k.root_quat).all() and np.isfinite(k.hinges).all())
+
+
+# ------------------------------------------------------------------------------- reference
+
+@dataclass
+class Pose:
+    root_pos: np.ndarray
+    root_quat: np.ndarray
+    hinges: np.ndarray
+
+    def copy(self) -> "Pose":
+        return Pose(self.root_pos.copy(), self.root_quat.copy(), self.hinges.copy())
+
+
+def rest_hinges() -> np.ndarray:
+    from physhmr.sim.procedural import _rest_hinges
+    return _rest_hinges(1)[0]
+
+
+def standing_pose(at: Pose) -> Pose:
+    """Standing, arms down, at the xy and heading of ``at``."""
+    return Pose(np.array([at.root_pos[0], at.root_pos[1], sk.standing_height()]),
+                rot.heading_quat(at.root_quat[None])[0], rest_hinges())
+
+
+def blend_pose(a: Pose, b: Pose, w: float) -> Pose:
+    """(1 - w) a + w b: lerp positions and hinges, slerp the root."""
+    w = float(np.clip(w, 0.0, 1.0))
+    return Pose((1 - w) * a.root_pos + w * b.root_pos, rot.slerp(a.root_quat[None], b.root_quat[None], np.array([w]))[0],
+                (1 - w) * a.hinges + w * b.hinges)
+
+
+def extrapolate(prev: Pose, cur: Pose, ratio: float) -> Pose:
+    """Causal constant-velocity extrapolation: cur + ratio * (cur - prev), hinges inside the limits."""
+    dq = rot.quat_mul(cur.root_quat, rot.quat_conj(prev.root_quat))
+    aa = rot.quat_to_axis_angle(dq) * ratio
+    q = rot.normalize(rot.quat_mul(rot.axis_angle_to_quat(aa), cur.root_quat))
+    h = cur.hinges + ratio * (cur.hinges - prev.hinges)
+    return Pose(cur.root_pos + ratio * (cur.root_pos - prev.root_pos), q,
+                np.clip(h, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]))
+
+
+class ReferenceState:
+    """FK of two consecutive reference poses -> the BodyState (at the second) a teacher reads."""
+
+    def __init__(self):
+        from physhmr.sim.motion import Kinematics
+        self.fk = Kinematics()
+
+    def __call__(self, cur: Pose, nxt: Pose, dt: float) -> BodyState:
+        bpos, bquat, _ = self.fk(np.stack([cur.root_pos, nxt.root_pos]), np.stack([cur.root_quat, nxt.root_quat]),
+                                 np.stack([cur.hinges, nxt.hinges]))
+        vel = (bpos[1] - bpos[0]) / dt
+        dq = rot.quat_mul(bquat[1], rot.quat_conj(bquat[0]))
+        angvel = rot.quat_to_axis_angle(dq) / dt
+        return BodyState(bpos[1:], bquat[1:], vel[None], angvel[None])
+
+
+# ---------------------------------------------------------------------------------- policy
+
+class NonFiniteOutput(ArithmeticError):
+    """A model produced NaN/inf; the message names the model and the first bad index."""
+
+
+def check_finite(name: str, x: np.ndarray) -> np.ndarray:
+    if not np.all(np.isfinite(x)):
+        bad = int(np.argmax(~np.isfinite(np.asarray(x).reshape(-1))))
+        raise NonFiniteOutput(f"{name}: non-finite output at index {bad}")
+    return x
+
+
+class TeacherPolicy:
+    """The imitation teacher: obs = teacher_obs(sim, ref at t+1); target = ref + (kd/kp) q̇_ref +
+    multiplier · scale · a (the manifest's ``residual`` block; refuses a bundle without it)."""
+
+    def __init__(self, bundle: Bundle | str | Path, threads: int = 1):
+        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle, kind="teacher")
+        man = self.bundle.manifest
+        if self.bundle.action_mode != "residual":
+            raise BundleError(f"bundle {self.bundle.folder}: teacher action mode {self.bundle.action_mode!r}, "
+                              "the runtime's track mode needs 'residual'")
+        res = man.get("residual")
+        if not isinstance(res, dict) or "multiplier" not in res:
+            raise BundleError(f"bundle {self.bundle.folder}: manifest lacks 'residual.multiplier'")
+        self.base = res.get("base", "pd_ff")
+        if self.base not in ("pd_ff", "ref"):
+            raise BundleError(f"bundle {self.bundle.folder}: residual.base {self.base!r} not supported")
+        self.scale = float(res["multiplier"]) * self.bundle.action_scale
+        inputs = man.get("inputs", {}).get("policy")
+        if inputs != ["teacher"]:
+            raise BundleError(f"bundle {self.bundle.folder}: policy reads {inputs!r}, expected ['teacher']")
+        self.session = self.bundle.session("policy", threads)
+        self.input_name = self.session.get_inputs()[0].name
+        self.obs = np.zeros((1, obs_spec.TEACHER.size), np.float32)
+
+    def targets(self, sim_state: BodyState, ref: BodyState, ref_hinges: np.ndarray, ref_hinge_vel: np.ndarray) -> np.ndarray:
+        self.obs[:] = teacher_obs(sim_state, ref)
+        a = self.session.run(None, {self.input_name: self.obs})[0][0].astype(np.float64)
+        check_finite("teacher policy", a)
+        base = ref_hinges + (FF * ref_hinge_vel if self.base == "pd_ff" else 0.0)
+        return base + self.scale * np.clip(a, -1.0, 1.0)
+
+
+class StudentPolicy:
+    """The visual-to-action student: obs laid out as ``obs_spec.STUDENT`` from named fields;
+    absolute actions (target = offset + scale · a)."""
+
+    def __init__(self, bundle: Bundle | str | Path, threads: int = 1):
+        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
+        if self.bundle.kind not in ("student", "encoder"):
+            raise BundleError(f"bundle {self.bundle.folder}: kind {self.bundle.kind!r} is not a student bundle")
+        if self.bundle.action_mode != "absolute":
+            raise BundleError(f"bundle {self.bundle.folder}: student action mode {self.bundle.action_mode!r}, expected 'absolute'")
+        self.session = self.bundle.session("policy", threads)
+        self.input_name = self.session.get_inputs()[0].name
+        self.obs = np.zeros((1, obs_spec.STUDENT.size), np.float32)
+        self.slices = obs_spec.STUDENT.slices()
+
+    def targets(self, fields: dict[str, np.ndarray]) -> np.ndarray:
+        for name, sl in self.slices.items():
+            if name in ("root_height", "body_pos", "body_rot", "body_vel", "body_angvel"):
+                continue
+            self.obs[0, sl] = fields[name]
+        so = obs_spec.SELF.size
+        self.obs[0, :so] = fields["self"]
+        a = self.session.run(None, {self.input_name: self.obs})[0][0].astype(np.float64)
+        check_finite("student policy", a)
+        return self.bundle.action_offset + self.bundle.action_scale * np.clip(a, -1.0, 1.0)
+
+
+def student_fields(sim_state: BodyState, sim_sites: np.ndarray, feature: np.ndarray, root_rot_next_world: np.ndarray,
+                   pose: PoseResult, camera: CameraModel) -> dict[str, np.ndarray]:
+    """The student's observation fields by obs_spec name (self obs, feature, Δτ, rays, ray_conf)."""
+    from physhmr.sim.rays import ray_displacements, split_ray_obs
+    tau = sim_state.body_quat[0, 0]
+    dtau = rot.quat_mul(rot.quat_conj(tau), np.asarray(root_rot_next_world, np.float64))
+    px = camera.intrinsics.undistort_points(pose.landmarks_px[sk.RAY_SITE_BLAZEPOSE])
+    conf = pose.confidence[sk.RAY_SITE_BLAZEPOSE].astype(np.float64)
+    r = ray_displacements(px, conf, camera.K, camera.T_hat_c2w, sim_sites[sk.RAY_SITE_INDEX], tau)
+    rays, rconf = split_ray_obs(r)
+    return {"self": self_obs(sim_state)[0], "feature": np.asarray(feature, np.float32).reshape(-1),
+            "delta_root_rot": rot.quat_to_6d(dtau[None])[0], "rays": rays, "ray_conf": rconf}
+
+
+def find_bundles(policy: str | Path | None, teacher: str | Path | None) -> tuple[Path | None, Path | None]:
+    """(student, teacher) folders: explicit ones, else the defaults under policies/ when present."""
+    def present(p):
+        return p if (p / "manifest.json").is_file() else None
+    student = Path(policy) if policy else present(DEFAULT_STUDENT)
+    teach = Path(teacher) if teacher else present(DEFAULT_TEACHER)
+    if student is not None and teacher is None:
+        # --policy may name a teacher bundle (track mode)
+        try:
+            import json
+            kind = json.loads((student / "manifest.json").read_text()).get("kind")
+        except (OSError, ValueError):
+            kind = None
+        if kind == "teacher":
+            return None, student
+    return student, teach
+
+
+def radians_between(q0: np.ndarray, q1: np.ndarray) -> float:
+    return float(rot.quat_angle(rot.quat_mul(q1, rot.quat_conj(q0)))) if np.all(np.isfinite(q0)) else math.nan
