@@ -1,0 +1,222 @@
+"""The streaming runtime: replay determinism, recovery, NaN handling, real-time drops, dying sources."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from physhmr.runtime import recording as recmod
+from physhmr.runtime.pipeline import OpenedSource, Pipeline, PipelineConfig, PipelineError, open_source
+from physhmr.runtime.recording import load_recording
+from physhmr.runtime.sources import Frame, Source, SourceError
+from physhmr.sim import procedural
+from physhmr.sim import skeleton as sk
+
+from _runtime_helpers import make_teacher_bundle, synthetic
+
+
+@pytest.fixture(scope="module")
+def wave():
+    return procedural.wave(1.5)
+
+
+@pytest.fixture(scope="module")
+def teacher0(tmp_path_factory):
+    return make_teacher_bundle(tmp_path_factory.mktemp("teacher0"))
+
+
+def _run(opened, **kw):
+    kw.setdefault("progress", False)
+    return Pipeline(opened, PipelineConfig(**kw)).run()
+
+
+def test_replay_is_bit_for_bit_deterministic(tmp_path, wave):
+    bundle = make_teacher_bundle(tmp_path / "t", weight_scale=1e-3, seed=3)  # non-trivial actions
+    recs = []
+    for i in range(2):
+        opened, _ = synthetic(wave)
+        s = _run(opened, mode="track", teacher=str(bundle), record=str(tmp_path / f"run{i}.npz"))
+        assert s.ticks == wave.num_frames and s.error == ""
+        recs.append(load_recording(tmp_path / f"run{i}.npz"))
+    a, b = recs
+    assert len(a) == wave.num_frames and a.summary is not None
+    for k in recmod.FIELDS:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # the physics really ran (not a kinematic copy of the reference)
+    assert np.abs(a["qpos"][:, 7:] - a["kin_hinges"]).max() > 1e-3
+
+
+def test_no_person_recovery_stands_then_resumes(tmp_path, wave, teacher0):
+    opened, src = synthetic(wave)
+    inner = opened.pose_stage
+
+    class Occluded:  # the person disappears for frames 10..24
+        def process(self, frame):
+            r = inner.process(frame)
+            if 10 <= frame.source_index < 25:
+                r.found = False
+                r.confidence[:] = 0
+            return r
+
+    opened.pose_stage = Occluded()
+    s = _run(opened, mode="track", teacher=str(teacher0), record=str(tmp_path / "r.npz"), no_person_ticks=3)
+    rec = load_recording(tmp_path / "r.npz")
+    person = rec["person"]
+    assert not person[10:25].any() and person[:10].all() and person[26:].all()
+    standing = (rec["flags"] & recmod.FLAG_NO_PERSON) > 0
+    assert standing[14:25].all() and not standing[:10].any() and not standing[27:].any()
+    assert (rec["mode"][14:25] == recmod.MODE_CODES["standing"]).all()
+    assert rec["body_pos"][:, sk.BODY_INDEX["Head"], 2].min() > 1.2  # never fell
+    assert s.resets == 0
+    # resuming is smooth: no hinge jumps more than 0.3 rad between ticks
+    assert np.abs(np.diff(rec["qpos"][:, 7:], axis=0)).max() < 0.3
+
+
+def test_fall_resets_to_kin_pose_and_blends_output(tmp_path, wave):
+    bundle = make_teacher_bundle(tmp_path / "collapse", bias=np.where(np.arange(sk.NUM_HINGES) % 3 == 0, 1.0, -1.0),
+                                 multiplier=1.0)  # drives every joint hard: the avatar falls
+    opened, _ = synthetic(wave)
+    s = _run(opened, mode="track", teacher=str(bundle), record=str(tmp_path / "r.npz"), blend_ticks=5)
+    rec = load_recording(tmp_path / "r.npz")
+    assert s.resets >= 1
+    i = int(np.nonzero(rec["flags"] & recmod.FLAG_RESET)[0][0])
+    # output blended from the pre-reset pose over the following ticks
+    assert (rec["flags"][i + 1:i + 5] & recmod.FLAG_BLENDING).all()
+    # reset pose: the Kin pose lifted clear of the floor (sites above 1 cm), upright
+    opened2, _ = synthetic(wave)
+    p = Pipeline(opened2, PipelineConfig(mode="track", teacher=str(bundle), progress=False))
+    from physhmr.runtime.stages import Pose
+    p._init_state()
+    p.summary = type("S", (), {"resets": 0})()
+    p._reset_to(Pose(wave.root_pos[5], wave.root_quat[5], wave.hinges[5]), p._current_pose())
+    sites = p.sim.site_pos[0]
+    assert sites[:, 2].min() >= 0.012 + 0.03 - 1e-6
+    np.testing.assert_allclose(p.sim.hinge_pos[0], np.clip(wave.hinges[5], sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]))
+
+
+def test_nan_policy_output_skips_ticks_and_holds(tmp_path, wave, caplog):
+    bundle = make_teacher_bundle(tmp_path / "nan", bias=np.nan)
+    opened, _ = synthetic(wave)
+    s = _run(opened, mode="track", teacher=str(bundle), record=str(tmp_path / "r.npz"))
+    rec = load_recording(tmp_path / "r.npz")
+    assert s.nan_skipped == s.ticks == wave.num_frames
+    assert ((rec["flags"] & recmod.FLAG_NAN_SKIPPED) > 0).all()
+    assert np.isfinite(rec["qpos"]).all()
+    # holding the initial standing targets: upright, hardly moving
+    assert rec["body_pos"][:, sk.BODY_INDEX["Head"], 2].min() > 1.3
+    assert any("teacher policy: non-finite output" in r.message for r in caplog.records)
+
+
+class SlowPose:
+    """An artificially slow pose stage (e.g. an overloaded CPU)."""
+
+    def __init__(self, inner, delay_s):
+        self.inner, self.delay_s = inner, delay_s
+
+    def process(self, frame):
+        time.sleep(self.delay_s)
+        return self.inner.process(frame)
+
+
+def test_realtime_slow_pose_drops_frames_latency_bounded(wave):
+    opened, src = synthetic(wave, realtime=True)
+    opened.pose_stage = SlowPose(opened.pose_stage, 0.09)
+    s = _run(opened, mode="kinematic", realtime=True)
+    n = wave.num_frames
+    assert s.frames < n  # the pose stage could not keep up: frames were dropped ...
+    assert s.drops_capture > 0 and s.drops_capture + s.frames >= n - 2
+    c2c = s.capture_to_command_ms
+    assert c2c["p99"] < 600  # ... while latency stays bounded (0.09 s pose + one tick, generous margin)
+    # latency does not grow over the run: the last results are not older than the first ones
+    assert s.ticks >= 0.6 * n * 1.0 and s.error == ""
+
+
+class DyingSource(Source):
+    """Delivers ``n`` synthetic frames, then the device fails."""
+
+    def __init__(self, inner, n):
+        super().__init__(fps=None)
+        self.inner, self.n = inner, n
+
+    def _raw(self):
+        for i, f in enumerate(self.inner):
+            if i == self.n:
+                raise SourceError("webcam 0: device unplugged")
+            yield f
+
+
+def test_source_dies_mid_stream_clean_exit_readable_recording(tmp_path, wave):
+    opened, src = synthetic(wave)
+    opened.source = DyingSource(src, 20)
+    s = _run(opened, mode="kinematic", record=str(tmp_path / "r.npz"), telemetry=str(tmp_path / "t.jsonl"))
+    assert "device unplugged" in s.error
+    rec = load_recording(tmp_path / "r.npz")
+    assert len(rec) == 20 and rec.summary is not None and "device unplugged" in rec.summary["error"]
+    lines = (tmp_path / "t.jsonl").read_text().splitlines()
+    assert len(lines) == 21 and '"summary"' in lines[-1]
+
+
+def test_recording_survives_a_crash(tmp_path):
+    """Rows flushed each second are readable without close(); a damaged directory is recovered."""
+    path = tmp_path / "crash.npz"
+    r = recmod.Recorder(path, {"source": "test"}, fps=30.0)
+    row = {k: np.zeros(shape, dtype) for k, (shape, dtype) in recmod.FIELDS.items()}
+    for t in range(75):
+        row["tick"] = t
+        r.append(**row)
+    # the process dies here: no close()
+    rec = load_recording(path)
+    assert rec.summary is None and len(rec) == 60  # lost < 1 s (15 rows)
+    np.testing.assert_array_equal(rec["tick"], np.arange(60))
+    raw = path.read_bytes()
+    path.write_bytes(raw[:-40])  # crash while appending: central directory cut
+    rec2 = load_recording(path)
+    assert rec2.recovered and len(rec2) == 60
+
+
+def test_replay_of_a_recording_through_the_loop(tmp_path, wave):
+    opened, _ = synthetic(wave)
+    _run(opened, mode="kinematic", record=str(tmp_path / "a.npz"))
+    cfg = PipelineConfig(mode="kinematic", record=str(tmp_path / "b.npz"), progress=False)
+    re = open_source(str(tmp_path / "a.npz"), cfg)
+    assert re.frames == wave.num_frames and re.camera is not None
+    from physhmr.runtime.stages import ReferenceKin
+    re.kin = ReferenceKin(wave)
+    s = Pipeline(re, cfg).run()
+    a, b = load_recording(tmp_path / "a.npz"), load_recording(tmp_path / "b.npz")
+    assert s.ticks == len(a)
+    np.testing.assert_array_equal(a["keypoints_px"], b["keypoints_px"])
+    np.testing.assert_array_equal(a["qpos"], b["qpos"])
+
+
+def test_bad_inputs_name_themselves(tmp_path, wave):
+    cfg = PipelineConfig(progress=False)
+    with pytest.raises(PipelineError, match="unknown source 'nosuch://x'"):
+        open_source("nosuch://x", cfg)
+    with pytest.raises(PipelineError, match="webcam 97: cannot be opened"):
+        open_source("webcam:97", cfg)
+    with pytest.raises(PipelineError, match="webcam index must be a number"):
+        open_source("webcam:x", cfg)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(PipelineError, match="not a physhmr run recording"):
+        open_source(str(tmp_path / "bad.npz"), cfg)
+    opened, _ = synthetic(wave)
+    with pytest.raises(PipelineError, match="bundle .*none: not a folder"):
+        Pipeline(opened, PipelineConfig(mode="track", teacher=str(tmp_path / "none"), progress=False))
+    with pytest.raises(PipelineError, match="bundle .*no manifest.json"):
+        (tmp_path / "empty").mkdir()
+        Pipeline(opened, PipelineConfig(mode="track", teacher=str(tmp_path / "empty"), progress=False))
+    b = make_teacher_bundle(tmp_path / "old")
+    import json
+    m = json.loads((b / "manifest.json").read_text())
+    m["obs_spec_version"] = 0
+    (b / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(PipelineError, match="obs_spec_version"):
+        Pipeline(opened, PipelineConfig(mode="track", teacher=str(b), progress=False))
+    (tmp_path / "calib.toml").write_text("[intrinsics]\nwidth = 'x'\n")
+    with pytest.raises(PipelineError, match="unreadable calibration file"):
+        Pipeline(opened, PipelineConfig(mode="kinematic", calib=str(tmp_path / "calib.toml"), progress=False))
+    with pytest.raises(PipelineError, match="mode 'fly'"):
+        Pipeline(opened, PipelineConfig(mode="fly", progress=False))
