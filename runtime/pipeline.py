@@ -384,7 +384,12 @@ class Pipeline:
                 from physhmr.runtime.encoder import CausalEncoder
             except ImportError:
                 raise PipelineError("mode v2a needs the causal encoder (physhmr.runtime.encoder, issue 5)") from None
-            self.encoder = CausalEncoder(self.student.bundle)
+            b = self.student.bundle
+            path = b.path("encoder") if "encoder" in b.manifest.get("files", {}) else b.folder
+            try:
+                self.encoder = CausalEncoder(path, cfg.policy_threads)
+            except (FileNotFoundError, ValueError) as exc:
+                raise PipelineError(f"bundle {b.folder}: {exc}") from None
         self.mode = mode
 
     # ------------------------------------------------------------------------ producers
@@ -593,6 +598,7 @@ class Pipeline:
         self._ref_prev: Pose | None = None
         self._nan_last_log = -1e9
         self._enc_out = None
+        self._enc_last_t = None
         self._last_out = None
 
     def _current_pose(self) -> Pose:
@@ -628,9 +634,7 @@ class Pipeline:
             if self._kin_obj is None:
                 self._kin_obj = self.kin_factory(cam)
             try:
-                enc_out = None
-                if self.encoder is not None and pose.found:
-                    enc_out = self.encoder.step(pose, cam, frame.timestamp)
+                enc_out = self._encode(pose, cam, frame.timestamp) if self.encoder is not None else None
                 k = as_kin_state(self._kin_obj.update(pose, frame.timestamp, enc_out))
                 if k.valid and not kin_finite(k):
                     raise NonFiniteOutput("kin: non-finite pose")
@@ -716,6 +720,19 @@ class Pipeline:
                 "overruns": s.overruns, "skipped": s.nan_skipped, "resets": s.resets,
                 "plaus": self._plaus, "flags": [n for b, n in recmod.FLAG_NAMES.items() if flags & b]})
 
+    def _encode(self, pose: PoseResult, cam, timestamp: float):
+        """One causal-encoder step on this frame (every frame: the encoder sees 'no person' too)."""
+        from types import SimpleNamespace
+        px = cam.intrinsics.undistort_points(pose.landmarks_px) if pose.found else pose.landmarks_px
+        dt = timestamp - self._enc_last_t if self._enc_last_t is not None else self.dt
+        out = self.encoder.step(SimpleNamespace(landmarks_px=px, confidence=pose.confidence, world=pose.world,
+                                                found=pose.found), cam.K, dt)
+        check_finite("encoder feature", np.asarray(out.feature))
+        check_finite("encoder root_rot_next", np.asarray(out.root_rot_next))
+        if pose.found:
+            self._enc_last_t = timestamp
+        return out
+
     def _nan(self, msg: str) -> None:
         self.summary.nan_skipped += 1
         now = time.monotonic()
@@ -755,7 +772,10 @@ class Pipeline:
         try:
             sim_state = BodyState.from_sim(self.sim)
             if use_student:
-                feat, root_next = self._enc_out.feature, self._enc_out.root_rot_world
+                from physhmr.sim.rotations import mat_to_quat, sixd_to_mat
+                feat = self._enc_out.feature
+                R_next = cam.T_hat_c2w[:3, :3] @ sixd_to_mat(np.asarray(self._enc_out.root_rot_next, np.float64)[None])[0]
+                root_next = mat_to_quat(R_next[None])[0]
                 fields_ = student_fields(sim_state, self.sim.site_pos[0], feat, root_next, pose, cam)
                 targets = self.student.targets(fields_)
             elif self.teacher is not None:

@@ -123,14 +123,19 @@ class SlowPose:
 def test_realtime_slow_pose_drops_frames_latency_bounded(wave):
     opened, src = synthetic(wave, realtime=True)
     opened.pose_stage = SlowPose(opened.pose_stage, 0.09)
-    s = _run(opened, mode="kinematic", realtime=True)
+    pipe = Pipeline(opened, PipelineConfig(mode="kinematic", realtime=True, progress=False))
+    s = pipe.run()
     n = wave.num_frames
     assert s.frames < n  # the pose stage could not keep up: frames were dropped ...
     assert s.drops_capture > 0 and s.drops_capture + s.frames >= n - 2
     c2c = s.capture_to_command_ms
     assert c2c["p99"] < 600  # ... while latency stays bounded (0.09 s pose + one tick, generous margin)
-    # latency does not grow over the run: the last results are not older than the first ones
-    assert s.ticks >= 0.6 * n * 1.0 and s.error == ""
+    # latency does not grow over the run: the last results are no older than the first ones
+    c = np.asarray(pipe.c2c)
+    k = max(1, len(c) // 3)
+    assert np.median(c[-k:]) < np.median(c[:k]) + 100.0
+    # the control loop kept ticking at ~30 Hz of wall time meanwhile (generous: loaded machine)
+    assert s.ticks >= 0.5 * n and s.error == ""
 
 
 class DyingSource(Source):

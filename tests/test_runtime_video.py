@@ -1,0 +1,37 @@
+"""tennis.mp4 end to end through the real perception stack (BlazePose, static camera, Kin)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SHARED = Path(os.environ.get("PHYSHMR_SHARED", Path(__file__).resolve().parents[1] / ".." / "shared"))
+TENNIS = SHARED / "video" / "tennis.mp4"
+
+
+@pytest.mark.skipif(not TENNIS.is_file(), reason=f"shared data absent: {TENNIS} (set PHYSHMR_SHARED)")
+def test_tennis_end_to_end(tmp_path):
+    pytest.importorskip("physhmr.runtime.kin", reason="needs the kinematic estimator (issue 5)")
+    from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
+    from physhmr.runtime.recording import load_recording
+    cfg = PipelineConfig(mode="kinematic", max_frames=75, record=str(tmp_path / "t.npz"),
+                         telemetry=str(tmp_path / "t.jsonl"), progress=False)
+    s = Pipeline(open_source(str(TENNIS), cfg), cfg).run()
+    assert s.ticks == 75 and s.error == ""
+    assert s.camera.startswith("static estimate")  # the server stands still at the start
+    rec = load_recording(tmp_path / "t.npz")
+    assert rec["pose_found"].mean() > 0.9
+    assert rec["person"][-10:].all()  # tracked once the camera is known
+    pelvis = rec["body_pos"][-10:, 0]
+    assert np.isfinite(rec["qpos"]).all() and (0.5 < pelvis[:, 2]).all() and (pelvis[:, 2] < 1.3).all()
+    # the simulated sites reproject near the detected keypoints (camera + Kin agree with the image)
+    from physhmr.sim import skeleton as sk
+    from physhmr.sim.rays import project_points
+    px, _ = project_points(rec["site_pos"][-1].astype(float), rec["camera_K"][-1], rec["camera_T"][-1])
+    kp = rec["keypoints_px"][-1][sk.SITE_BLAZEPOSE]
+    ok = rec["keypoints_conf"][-1][sk.SITE_BLAZEPOSE] > 0.5
+    height_px = kp[ok, 1].max() - kp[ok, 1].min()
+    assert np.median(np.linalg.norm(px[ok] - kp[ok], axis=1)) < 0.1 * height_px
