@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import logging
 import queue
+from collections import deque
 import threading
 import time
 import tomllib
@@ -357,7 +358,7 @@ class Pipeline:
         self.ref_state = ReferenceState()
         self.stats = LatencyStats()
         self.meter = PlausibilityMeter()
-        self.c2c: list[float] = []
+        self.c2c: deque[float] = deque(maxlen=4096)  # recent capture -> command latencies (ms)
         self._stop = threading.Event()
 
     # ------------------------------------------------------------------------ setup
@@ -569,13 +570,14 @@ class Pipeline:
         if now - self._bar_last < self.cfg.status_every_s:
             return
         self._bar_last = now
-        lat = self.stats.samples.get("tick", [])
-        c2c = self.c2c[-90:]
-        pl = self.meter.history[-1] if self.meter.history else {}
+        st = self.stats
+        c2c = st.recent_values.get("capture_to_command")
+        pl = self.meter.last
         bar.set_postfix_str(
-            f"person {'yes' if self._person else 'no '} | tick p50 {np.percentile(lat[-90:], 50):.1f} "
-            f"p99 {np.percentile(lat[-90:], 99):.1f} ms"
-            + (f" | lat p50 {np.percentile(c2c, 50):.0f} p99 {np.percentile(c2c, 99):.0f} ms" if c2c else "")
+            f"person {'yes' if self._person else 'no '} | tick p50 {st.recent('tick', 50):.1f} "
+            f"p99 {st.recent('tick', 99):.1f} ms"
+            + (f" | lat p50 {st.recent('capture_to_command', 50):.0f} p99 {st.recent('capture_to_command', 99):.0f} ms"
+               if c2c else "")
             + (f" | FS {pl.get('fs_mm') or 0:.1f} mm pen {pl.get('pen_mm') or 0:.1f} mm" if pl else ""), refresh=False)
 
     # ------------------------------------------------------------------------ state
@@ -697,7 +699,9 @@ class Pipeline:
             self._out_blend = (pre, left - 1) if left > 1 else None
         t_cmd = time.monotonic()
         if fresh:
-            self.c2c.append((t_cmd - item.capture_wall) * 1e3)
+            c2c = (t_cmd - item.capture_wall) * 1e3
+            self.stats.add("capture_to_command", c2c)
+            self.c2c.append(c2c)
         # outputs
         t0 = tp()
         self._outputs_tick(frame, pose, cam, qpos, bpos, bquat, sites, person, flags, mode_code, fresh)
@@ -713,7 +717,7 @@ class Pipeline:
             self.telemetry.write({
                 "tick": self._tick_index - 1, "t": round((self._tick_index - 1) * self.dt, 4),
                 "frame": frame.index, "new_frame": fresh, "age_ms": round(age_ms, 2), "person": person,
-                "mode": self.mode, "lat_ms": {k: round(v[-1], 3) for k, v in self.stats.samples.items()},
+                "mode": self.mode, "lat_ms": {k: round(v, 3) for k, v in self.stats.last.items()},
                 "drops": {"capture": getattr(getattr(self, "_frames_slot", None), "drops", 0),
                           "pose": getattr(getattr(self, "_results_slot", None), "drops", 0),
                           "render": s.drops_render},
@@ -940,10 +944,7 @@ class Pipeline:
     def _finish(self, s: RunSummary) -> None:
         s.fps = s.ticks / s.wall_s if s.wall_s > 0 else 0.0
         s.latency_ms = self.stats.table()
-        if self.c2c:
-            a = np.asarray(self.c2c)
-            s.capture_to_command_ms = {"p50": round(float(np.percentile(a, 50)), 2),
-                                       "p99": round(float(np.percentile(a, 99)), 2), "n": len(a)}
+        s.capture_to_command_ms = s.latency_ms.pop("capture_to_command", {})
         s.plausibility = self.meter.summary()
         s.camera = self.camera.how
         if not s.end_reason:

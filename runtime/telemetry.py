@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 from collections import deque
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +45,9 @@ class PlausibilityMeter:
         self.feet: deque[np.ndarray] = deque(maxlen=window)
         self.rest = _standing_foot_heights()
         self.margin = contact_margin
-        self.history: list[dict] = []
+        self.last: dict = {}
+        self._sums = {"fs_mm": 0.0, "hv_mm2": 0.0, "pen_mm": 0.0}
+        self._n = 0
 
     def reset(self) -> None:
         self.feet.clear()
@@ -63,40 +64,72 @@ class PlausibilityMeter:
         out = {"fs_mm": round(metrics.foot_sliding(f, contact), 3),
                "hv_mm2": round(metrics.foot_height_variance(rel), 3),
                "pen_mm": round(metrics.penetration(rel), 3)}
-        self.history.append(out)
+        self.last = out
+        self._n += 1
+        for k in self._sums:
+            self._sums[k] += out[k]
         return out
 
     def summary(self) -> dict:
-        if not self.history:
+        """Means over the run of the sliding-window values."""
+        if not self._n:
             return {}
-        return {k: float(np.mean([h[k] for h in self.history])) for k in ("fs_mm", "hv_mm2", "pen_mm")}
+        return {k: v / self._n for k, v in self._sums.items()}
 
 
-@dataclass
 class LatencyStats:
-    """Per-stage latency samples (ms) and counters."""
+    """Per-stage latency (ms) in constant memory: a log-spaced histogram (percentiles within 1 %),
+    the last value and a ring of recent values (status line), per stage."""
 
-    samples: dict[str, list[float]] = field(default_factory=dict)
+    EDGES = np.logspace(-3, 5, 1601)  # 1 µs .. 100 s
+
+    def __init__(self, recent: int = 256):
+        self.hist: dict[str, np.ndarray] = {}
+        self.last: dict[str, float] = {}
+        self.recent_values: dict[str, deque] = {}
+        self.sums: dict[str, float] = {}
+        self._recent = recent
 
     def add(self, stage: str, ms: float) -> None:
-        self.samples.setdefault(stage, []).append(float(ms))
+        ms = float(ms)
+        h = self.hist.get(stage)
+        if h is None:
+            h = self.hist[stage] = np.zeros(len(self.EDGES) + 1, np.int64)
+            self.recent_values[stage] = deque(maxlen=self._recent)
+            self.sums[stage] = 0.0
+        h[int(np.searchsorted(self.EDGES, ms))] += 1
+        self.last[stage] = ms
+        self.recent_values[stage].append(ms)
+        self.sums[stage] += ms
+
+    def count(self, stage: str) -> int:
+        h = self.hist.get(stage)
+        return int(h.sum()) if h is not None else 0
+
+    def percentile(self, stage: str, q: float) -> float:
+        h = self.hist.get(stage)
+        if h is None or not h.sum():
+            return float("nan")
+        cum = np.cumsum(h)
+        k = int(np.searchsorted(cum, q / 100.0 * cum[-1]))
+        e = self.EDGES
+        lo = e[k - 1] if k > 0 else 0.0
+        hi = e[k] if k < len(e) else e[-1]
+        return float(np.sqrt(lo * hi)) if lo > 0 else float(hi)
 
     def percentiles(self, stage: str, qs=(50, 99)) -> dict[str, float]:
-        v = self.samples.get(stage)
-        if not v:
+        n = self.count(stage)
+        if not n:
             return {}
-        a = np.asarray(v)
-        return {f"p{q}": round(float(np.percentile(a, q)), 3) for q in qs} | {"mean": round(float(a.mean()), 3),
-                                                                              "n": len(v)}
+        return {f"p{q}": round(self.percentile(stage, q), 3) for q in qs} | {
+            "mean": round(self.sums[stage] / n, 3), "n": n}
 
-    def recent(self, stage: str, n: int = 90, q: float = 50) -> float:
-        v = self.samples.get(stage)
-        if not v:
-            return float("nan")
-        return float(np.percentile(np.asarray(v[-n:]), q))
+    def recent(self, stage: str, q: float = 50) -> float:
+        v = self.recent_values.get(stage)
+        return float(np.percentile(np.asarray(v), q)) if v else float("nan")
 
     def table(self) -> dict[str, dict[str, float]]:
-        return {k: self.percentiles(k) for k in self.samples}
+        return {k: self.percentiles(k) for k in self.hist}
 
 
 class TelemetryWriter:

@@ -161,6 +161,12 @@ def test_source_dies_mid_stream_clean_exit_readable_recording(tmp_path, wave):
     assert len(rec) == 20 and rec.summary is not None and "device unplugged" in rec.summary["error"]
     lines = (tmp_path / "t.jsonl").read_text().splitlines()
     assert len(lines) == 21 and '"summary"' in lines[-1]
+    import json
+    first, last = json.loads(lines[5]), json.loads(lines[-1])["summary"]
+    assert {"pose", "camera", "kin", "policy", "sim", "output", "tick"} <= set(first["lat_ms"])
+    assert first["age_ms"] >= 0 and first["person"] and {"capture", "pose", "render"} <= set(first["drops"])
+    assert set(first["plaus"]) == {"fs_mm", "hv_mm2", "pen_mm"} and first["plaus"]["pen_mm"] is not None
+    assert last["ticks"] == 20 and last["latency_ms"]["tick"]["n"] == 20 and last["capture_to_command_ms"]["p99"] > 0
 
 
 def test_recording_survives_a_crash(tmp_path):
@@ -225,3 +231,32 @@ def test_bad_inputs_name_themselves(tmp_path, wave):
         Pipeline(opened, PipelineConfig(mode="kinematic", calib=str(tmp_path / "calib.toml"), progress=False))
     with pytest.raises(PipelineError, match="mode 'fly'"):
         Pipeline(opened, PipelineConfig(mode="fly", progress=False))
+
+
+def test_ctrl_c_closes_recording_and_puts_the_rig_in_its_safe_state(tmp_path, wave):
+    from physhmr.drivers.controller import RigController
+    from pathlib import Path
+    rig_file = Path(__file__).resolve().parents[1] / "drivers" / "rigs" / "upper_body_dynamixel.toml"
+    rig = RigController.from_file(rig_file, fake=True)
+    st = rig.start()
+    assert st.ok, st.summary()
+    opened, _ = synthetic(wave)
+    inner = opened.kin
+
+    class Interrupting:  # the user presses Ctrl-C at frame 15 (KeyboardInterrupt in the loop's thread)
+        name = "reference"
+
+        def update(self, pose, t, enc=None):
+            if round(t * 30) == 15:
+                raise KeyboardInterrupt
+            return inner.update(pose, t, enc)
+
+    opened.kin = Interrupting()
+    p = Pipeline(opened, PipelineConfig(mode="kinematic", record=str(tmp_path / "r.npz"), progress=False), rig=rig)
+    with pytest.raises(KeyboardInterrupt):
+        p.run()
+    rec = load_recording(tmp_path / "r.npz")
+    assert len(rec) == 15 and rec.summary["end_reason"] == "interrupted (Ctrl-C)"
+    status = rig.status()
+    assert status.state == "idle" and rig.fake is None  # torque off, bus released, fakes stopped
+    assert status.cycles > 0  # the rig had been driven by the loop
