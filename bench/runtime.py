@@ -161,13 +161,13 @@ def main(argv=None) -> int:
     p = Pipeline(opened, PipelineConfig(mode="track", teacher=str(teacher), progress=False,
                                         record=str(tmp / "long.npz"), telemetry=str(tmp / "long.jsonl")))
     samples = []
-    orig = p._outputs_tick
+    orig = p.meter.update
 
-    def sampled(*a, **kw):
+    def sampled(*a, **kw):  # called once per tick
         if p._tick_index % 1000 == 0:
             samples.append((p._tick_index, rss_mb()))
         return orig(*a, **kw)
-    p._outputs_tick = sampled
+    p.meter.update = sampled
     s = p.run()
     samples.append((s.ticks, rss_mb()))
     out["long_replay"] = {"ticks": s.ticks, "fps": s.fps, "rss_mb": samples}

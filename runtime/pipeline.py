@@ -51,7 +51,8 @@ from physhmr.runtime.stages import (BlazePoseStage, CameraStage, CameraStageConf
                                     ReferenceState, StudentPolicy, TeacherPolicy, as_kin_state, blend_pose,
                                     check_finite, estimator_kin_factory, extrapolate, find_bundles, fixed_camera,
                                     kin_finite, standing_pose, student_fields)
-from physhmr.runtime.telemetry import LatencyStats, PlausibilityMeter, TelemetryWriter
+from physhmr.runtime.outputs import Outputs
+from physhmr.runtime.telemetry import LatencyStats, PlausibilityMeter
 from physhmr.sim import skeleton as sk
 from physhmr.sim.humanoid import HINGE_QPOS, NQ, ROOT_POS, ROOT_QUAT
 from physhmr.sim.motion import Kinematics
@@ -462,7 +463,11 @@ class Pipeline:
         self.summary = s = RunSummary(self.opened.description, self.mode, self.kin_name,
                                       "realtime" if cfg.realtime else "replay")
         self._producer_error: BaseException | None = None
-        self._open_outputs()
+        try:
+            self.outputs = Outputs(self, cfg, self.rig)
+        except PipelineError:
+            self.source.close()
+            raise
         self._init_state()
         t_start = time.monotonic()
         interrupted = None
@@ -594,14 +599,11 @@ class Pipeline:
         self._tick_index = 0
         self._frames = 0
         self._last_frame_index = -1
-        self._render_ms = 0.0
-        self._avatar_img = None
         self._warned: set[str] = set()
         self._ref_prev: Pose | None = None
         self._nan_last_log = -1e9
         self._enc_out = None
         self._enc_last_t = None
-        self._last_out = None
 
     def _current_pose(self) -> Pose:
         q = self.sim.qpos[0]
@@ -704,25 +706,26 @@ class Pipeline:
             self.c2c.append(c2c)
         # outputs
         t0 = tp()
-        self._outputs_tick(frame, pose, cam, qpos, bpos, bquat, sites, person, flags, mode_code, fresh)
+        plaus = self.meter.update(bpos)
+        self.outputs.tick(frame, pose, cam, self._kin, qpos, bpos, bquat, sites, person, flags, mode_code, fresh)
         self.stats.add("output", (tp() - t0) * 1e3)
         # rendering: lowest priority
-        self._render_tick(frame, pose, cam, sites, person, deadline)
+        self.outputs.render(frame, pose, cam, qpos, sites, person, deadline)
         s.ticks += 1
         s.person_ticks += int(person)
         self._tick_index += 1
         tick_ms = (tp() - t_a) * 1e3
         self.stats.add("tick", tick_ms)
-        if self.telemetry is not None:
-            self.telemetry.write({
+        if self.outputs.telemetry is not None:
+            self.outputs.telemetry.write({
                 "tick": self._tick_index - 1, "t": round((self._tick_index - 1) * self.dt, 4),
                 "frame": frame.index, "new_frame": fresh, "age_ms": round(age_ms, 2), "person": person,
                 "mode": self.mode, "lat_ms": {k: round(v, 3) for k, v in self.stats.last.items()},
                 "drops": {"capture": getattr(getattr(self, "_frames_slot", None), "drops", 0),
                           "pose": getattr(getattr(self, "_results_slot", None), "drops", 0),
-                          "render": s.drops_render},
+                          "render": self.outputs.drops_render},
                 "overruns": s.overruns, "skipped": s.nan_skipped, "resets": s.resets,
-                "plaus": self._plaus, "flags": [n for b, n in recmod.FLAG_NAMES.items() if flags & b]})
+                "plaus": plaus, "flags": [n for b, n in recmod.FLAG_NAMES.items() if flags & b]})
 
     def _encode(self, pose: PoseResult, cam, timestamp: float):
         """One causal-encoder step on this frame (every frame: the encoder sees 'no person' too)."""
@@ -825,122 +828,6 @@ class Pipeline:
         self.meter.reset()
         log.info("tick %d: fall/divergence reset to the Kin pose (lifted %.3f m)", self._tick_index, lift)
 
-    # ------------------------------------------------------------------------ outputs
-    def _open_outputs(self) -> None:
-        cfg = self.cfg
-        self.recorder = self.telemetry = self.vmc = self.video = self.avatar = self.viewer = None
-        try:
-            if cfg.record:
-                meta = {"source": self.opened.description, "mode": self.mode, "kin": self.kin_name,
-                        "timing": "realtime" if cfg.realtime else "replay",
-                        "student": str(self.student.bundle.folder) if self.student else None,
-                        "teacher": str(self.teacher.bundle.folder) if self.teacher else None,
-                        "mirror": cfg.mirror, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
-                self.recorder = recmod.Recorder(cfg.record, meta, self.fps)
-            if cfg.telemetry:
-                self.telemetry = TelemetryWriter(cfg.telemetry)
-            if cfg.vmc:
-                from physhmr.runtime.vmc import VmcSender
-                self.vmc = VmcSender.from_spec(cfg.vmc)
-            if cfg.out:
-                from physhmr.runtime.render import VideoOut
-                self.video = VideoOut(cfg.out, self.fps)
-            if cfg.out and cfg.render_avatar or cfg.view:
-                import mujoco
-                self._render_data = mujoco.MjData(self.sim.model)
-            if cfg.out and cfg.render_avatar:
-                from physhmr.runtime.render import AvatarRenderer
-                self.avatar = AvatarRenderer(self.sim.model, cfg.render_height, cfg.render_height)
-            if cfg.view:
-                from physhmr.runtime.render import display_available
-                if display_available():
-                    import mujoco.viewer
-                    self.viewer = mujoco.viewer.launch_passive(self.sim.model, self._render_data)
-                else:
-                    log.warning("--view: no display (DISPLAY/WAYLAND_DISPLAY unset); use --out for an offscreen overlay")
-        except (OSError, ValueError, RuntimeError) as exc:
-            self._close_outputs()
-            raise PipelineError(str(exc)) from None
-        self._plaus = {}
-
-    def _outputs_tick(self, frame, pose, cam, qpos, bpos, bquat, sites, person, flags, mode_code, fresh) -> None:
-        self._plaus = self.meter.update(bpos)
-        t = (self._tick_index) * self.dt
-        if self.recorder is not None:
-            k = self._kin
-            nan3 = np.full(3, np.nan)
-            self.recorder.append(
-                tick=self._tick_index, frame_index=frame.index, frame_time=frame.timestamp, new_frame=fresh,
-                qpos=qpos, body_pos=bpos, body_quat=bquat, site_pos=sites, pose_found=pose.found,
-                keypoints_px=pose.landmarks_px, keypoints_conf=pose.confidence, keypoints_world=pose.world,
-                person=person, kin_root_pos=k.root_pos if k else nan3, kin_root_quat=k.root_quat if k else np.full(4, np.nan),
-                kin_hinges=k.hinges if k else np.full(sk.NUM_HINGES, np.nan), mode=mode_code, flags=flags,
-                camera_K=cam.K if cam else np.full((3, 3), np.nan),
-                camera_T=cam.T_hat_c2w if cam else np.full((4, 4), np.nan),
-                image_size=(frame.image.shape[1], frame.image.shape[0]))
-        if self.vmc is not None:
-            self.vmc.send(bpos, bquat, t)
-        if self.rig is not None:
-            from physhmr.drivers.retarget import HumanoidFrame
-            self.rig.update(HumanoidFrame(qpos[HINGE_QPOS], bpos, bquat, t, holding=not person,
-                                          resetting=bool(flags & (recmod.FLAG_RESET | recmod.FLAG_BLENDING))))
-        self._last_out = (qpos, sites)
-
-    def _render_tick(self, frame, pose, cam, sites, person, deadline) -> None:
-        if self.video is None and self.viewer is None:
-            return
-        import mujoco
-        qpos = self._last_out[0]
-        if deadline is not None:  # real time: render only with slack
-            slack_ms = (deadline - time.monotonic()) * 1e3
-            if slack_ms < 1.5 * self._render_ms + 2.0:
-                self.summary.drops_render += 1
-                if self.video is not None and self._avatar_img is not None:
-                    self._write_overlay(frame, pose, cam, sites, person)
-                return
-        t0 = time.perf_counter()
-        d = self._render_data
-        d.qpos[:] = qpos
-        mujoco.mj_kinematics(self.sim.model, d)
-        if self.avatar is not None:
-            self._avatar_img = self.avatar.render(d)
-        if self.viewer is not None and self.viewer.is_running():
-            self.viewer.sync()
-        if self.video is not None:
-            self._write_overlay(frame, pose, cam, sites, person)
-        ms = (time.perf_counter() - t0) * 1e3
-        self._render_ms = 0.8 * self._render_ms + 0.2 * ms if self._render_ms else ms
-        self.stats.add("render", ms)
-
-    def _write_overlay(self, frame, pose, cam, sites, person) -> None:
-        import cv2
-        from physhmr.runtime.render import draw_input, side_by_side
-        img = cv2.flip(frame.image, 1) if self.cfg.mirror else frame.image
-        status = f"{self.mode} | t {self._tick_index * self.dt:5.2f} s | {'person' if person else 'no person'}"
-        left = draw_input(img, pose.landmarks_px if pose.found else None, pose.confidence, sites,
-                          cam.K if cam else None, cam.T_hat_c2w if cam else None, status)
-        self.video.write(side_by_side(left, self._avatar_img, self.cfg.render_height))
-
-    def _close_outputs(self, summary: dict | None = None) -> None:
-        for name in ("recorder", "telemetry"):
-            obj = getattr(self, name, None)
-            if obj is not None:
-                try:
-                    obj.close(summary)
-                except Exception as exc:  # keep closing the rest
-                    log.error("closing %s: %s", name, exc)
-        for name in ("vmc", "video", "avatar"):
-            obj = getattr(self, name, None)
-            if obj is not None:
-                obj.close()
-        if getattr(self, "viewer", None) is not None:
-            self.viewer.close()
-        if self.rig is not None:
-            try:
-                self.rig.close()  # safe state: torque off / damping
-            except Exception as exc:
-                log.error("closing the rig: %s", exc)
-
     def _finish(self, s: RunSummary) -> None:
         s.fps = s.ticks / s.wall_s if s.wall_s > 0 else 0.0
         s.latency_ms = self.stats.table()
@@ -953,8 +840,10 @@ class Pipeline:
             err = self._producer_error
             s.error = f"{type(err).__name__}: {err}"
             log.error("source/pose stage failed: %s", s.error)
-        for key, obj in (("recording", self.recorder), ("telemetry", self.telemetry), ("overlay", self.video)):
+        o = self.outputs
+        for key, obj in (("recording", o.recorder), ("telemetry", o.telemetry), ("overlay", o.video)):
             if obj is not None:
                 s.outputs[key] = str(obj.path)
+        s.drops_render = o.drops_render
         self.source.close()
-        self._close_outputs(s.to_dict())
+        o.close(s.to_dict())

@@ -87,8 +87,9 @@ def demo_camera(clip, size=(640, 480), hfov_deg: float = 65.0):
     w, h = size
     f = (w / 2) / np.tan(np.radians(hfov_deg) / 2)
     K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
-    dist = max(4.0, 1.2 * extent + 2.5)
-    eye = [centre[0] + 0.25 * dist, centre[1] - dist, 1.4]
+    dist = max(3.5, 1.2 * extent + 2.5)
+    a = np.radians(-55.0)  # in front of the performer (who faces +x at the start), to the right
+    eye = [centre[0] + dist * np.cos(a), centre[1] + dist * np.sin(a), 1.4]
     return VirtualCamera(K, look_at(eye, [centre[0], centre[1], 0.85]), size)
 
 
