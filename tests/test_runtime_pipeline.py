@@ -260,3 +260,45 @@ def test_ctrl_c_closes_recording_and_puts_the_rig_in_its_safe_state(tmp_path, wa
     status = rig.status()
     assert status.state == "idle" and rig.fake is None  # torque off, bus released, fakes stopped
     assert status.cycles > 0  # the rig had been driven by the loop
+
+
+def test_realtime_rendering_is_dropped_first(tmp_path, wave):
+    """With an overlay whose avatar render does not fit a tick, renders are dropped, ticks are not."""
+    opened, _ = synthetic(wave, realtime=True)
+
+    class SlowRenderer:  # an avatar render that takes longer than a tick
+        def __init__(self, *a, **kw):
+            pass
+
+        def render(self, data):
+            time.sleep(0.05)
+            return np.zeros((120, 120, 3), np.uint8)
+
+        def close(self):
+            pass
+
+    import physhmr.runtime.render as render
+    orig = render.AvatarRenderer
+    render.AvatarRenderer = SlowRenderer
+    try:
+        s = _run(opened, mode="kinematic", realtime=True, out=str(tmp_path / "o.mp4"), render_height=120)
+    finally:
+        render.AvatarRenderer = orig
+    assert s.drops_render > 0.3 * s.ticks  # most renders dropped ...
+    assert s.ticks >= 0.6 * wave.num_frames  # ... while the loop kept its rate
+    import cv2
+    cap = cv2.VideoCapture(str(tmp_path / "o.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == s.ticks  # the video keeps its timing
+    cap.release()
+
+
+def test_toml_config(tmp_path):
+    from physhmr.runtime.pipeline import load_config
+    (tmp_path / "run.toml").write_text('[run]\nmode = "track"\nblend_ticks = 4\nrealtime = true\n')
+    cfg = load_config(tmp_path / "run.toml")
+    assert (cfg.mode, cfg.blend_ticks, cfg.realtime) == ("track", 4, True)
+    (tmp_path / "bad.toml").write_text('[run]\nmode = "track"\nblend = 4\n')
+    with pytest.raises(PipelineError, match=r"unknown keys \['blend'\]"):
+        load_config(tmp_path / "bad.toml")
+    with pytest.raises(PipelineError, match="config file not found"):
+        load_config(tmp_path / "none.toml")
