@@ -99,7 +99,8 @@ def demo_clips(seconds: float):
 
 
 def run_demo(out_dir: str | Path, motions=("walk", "turn", "wave"), seconds: float = 4.0, mode: str = "auto",
-             progress: bool = True, render_avatar: bool = True) -> tuple[list[DemoResult], Path]:
+             progress: bool = True, render_avatar: bool = True, policy: str | None = None,
+             teacher: str | None = None) -> tuple[list[DemoResult], Path]:
     """Each motion through the whole loop (synthetic source, virtual camera); returns the results
     and the report path (report.md + report.json in ``out_dir``)."""
     from physhmr.runtime.pipeline import OpenedSource, Pipeline, PipelineConfig
@@ -122,7 +123,7 @@ def run_demo(out_dir: str | Path, motions=("walk", "turn", "wave"), seconds: flo
         opened = OpenedSource(src, f"synthetic {name} ({clip.num_frames} frames)", SyntheticPoseStage(src),
                               fixed_camera(cam.K, cam.T_c2w, cam.size, "virtual camera"),
                               kin=None if has_estimator else ReferenceKin(clip), frames=clip.num_frames)
-        cfg = PipelineConfig(mode=mode, out=str(out_dir / f"{name}.mp4"), record=str(out_dir / f"{name}.npz"),
+        cfg = PipelineConfig(mode=mode, policy=policy, teacher=teacher, out=str(out_dir / f"{name}.mp4"), record=str(out_dir / f"{name}.npz"),
                              telemetry=str(out_dir / f"{name}.jsonl"), progress=progress, render_avatar=render_avatar)
         summary = Pipeline(opened, cfg).run()
         rec = load_recording(out_dir / f"{name}.npz")
@@ -169,7 +170,8 @@ def _demo(args) -> int:
     _setup_logging(args.verbose)
     motions = ("walk", "turn", "wave") if args.motion == "all" else (args.motion,)
     try:
-        results, report = run_demo(args.out, motions, args.seconds, args.mode, progress=not args.no_progress)
+        results, report = run_demo(args.out, motions, args.seconds, args.mode, progress=not args.no_progress,
+                                   policy=args.policy, teacher=args.teacher)
     except PipelineError as exc:
         raise CLIError(str(exc)) from None
     for r in results:
@@ -219,6 +221,8 @@ def register(sub) -> None:
     d.add_argument("--motion", choices=("all", "walk", "turn", "wave"), default="all")
     d.add_argument("--seconds", type=float, default=4.0)
     d.add_argument("--mode", choices=("auto", "v2a", "track", "kinematic"), default="auto")
+    d.add_argument("--policy", default=None, help="bundle folder (default: policies/default when present)")
+    d.add_argument("--teacher", default=None, help="teacher bundle (default: policies/teacher when present)")
     d.add_argument("--no-progress", action="store_true")
     d.add_argument("-v", "--verbose", action="store_true")
     d.set_defaults(func=_demo)
