@@ -62,6 +62,10 @@ from physhmr.sim.physics_spec import PHYSICS_SPEC
 log = logging.getLogger("physhmr.runtime")
 
 MODES = ("auto", "v2a", "track", "kinematic")
+PHASE_GAIN = 0.5
+"""Real time: fraction of a fresh result's waiting time by which the 30 Hz schedule is moved earlier."""
+PHASE_MARGIN_S = 0.002
+"""Real time: waiting this long for the next slot is fine (no phase correction)."""
 
 
 class PipelineError(RuntimeError):
@@ -233,6 +237,8 @@ class Item:
     pose: PoseResult
     capture_wall: float
     pose_ms: float
+    done_wall: float = 0.0
+    """When the pose result was ready (monotonic s)."""
 
 
 class Latest:
@@ -451,7 +457,7 @@ class Pipeline:
                 frame, cap = item
                 t0 = time.perf_counter()
                 pose = self.pose_stage.process(frame)
-                out.put(Item(frame, pose, cap, (time.perf_counter() - t0) * 1e3))
+                out.put(Item(frame, pose, cap, (time.perf_counter() - t0) * 1e3, time.monotonic()))
         except BaseException as exc:
             self._producer_error = exc
         finally:
@@ -528,7 +534,8 @@ class Pipeline:
                         if results.closed:
                             break
                         continue
-                    t0 = time.monotonic()
+                    t0 = t_nominal = time.monotonic()
+                    phase = 0.0
                 else:
                     slot = t0 + k * period
                     wait = slot - time.monotonic()
@@ -541,6 +548,11 @@ class Pipeline:
                         item = last
                 slot = t0 + k * period
                 last = item
+                if fresh:  # phase lock: slots move to just after results arrive, within one period of
+                    waited = slot - item.done_wall  # the nominal schedule (so the rate stays exactly 30 Hz)
+                    if waited > PHASE_MARGIN_S:
+                        phase = max(phase - PHASE_GAIN * (waited - PHASE_MARGIN_S), -period)
+                        t0 = t_nominal + phase
                 self._tick(item, fresh, time.monotonic(), slot + period)
                 end = time.monotonic()
                 if end > slot + period:
