@@ -391,7 +391,12 @@ class Pipeline:
             try:
                 from physhmr.runtime.encoder import CausalEncoder
             except ImportError:
-                raise PipelineError("mode v2a needs the causal encoder (physhmr.runtime.encoder, issue 5)") from None
+                if cfg.mode == "v2a":
+                    raise PipelineError("mode v2a needs the causal encoder (physhmr.runtime.encoder, issue 5)") from None
+                log.warning("student bundle found but no causal encoder (physhmr.runtime.encoder): not using it")
+                self.student = None
+                self.mode = "track" if self.teacher is not None else "kinematic"
+                return
             b = self.student.bundle
             path = b.path("encoder") if "encoder" in b.manifest.get("files", {}) else b.folder
             try:

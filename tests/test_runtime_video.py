@@ -35,3 +35,18 @@ def test_tennis_end_to_end(tmp_path):
     ok = rec["keypoints_conf"][-1][sk.SITE_BLAZEPOSE] > 0.5
     height_px = kp[ok, 1].max() - kp[ok, 1].min()
     assert np.median(np.linalg.norm(px[ok] - kp[ok], axis=1)) < 0.1 * height_px
+
+
+@pytest.mark.skipif(not TENNIS.is_file(), reason=f"shared data absent: {TENNIS} (set PHYSHMR_SHARED)")
+def test_tennis_replay_is_deterministic(tmp_path):
+    pytest.importorskip("physhmr.runtime.kin", reason="needs the kinematic estimator (issue 5)")
+    from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
+    from physhmr.runtime.recording import FIELDS, load_recording
+    recs = []
+    for i in range(2):
+        cfg = PipelineConfig(mode="kinematic", max_frames=70, record=str(tmp_path / f"{i}.npz"), progress=False)
+        Pipeline(open_source(str(TENNIS), cfg), cfg).run()
+        recs.append(load_recording(tmp_path / f"{i}.npz"))
+    assert recs[0]["person"].any()
+    for k in FIELDS:
+        np.testing.assert_array_equal(recs[0][k], recs[1][k], err_msg=k)
