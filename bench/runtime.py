@@ -114,6 +114,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=240, help="video frames per run")
     ap.add_argument("--long-seconds", type=float, default=120.0, help="simulated seconds of the memory run")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--only-memory", action="store_true", help="only part 4")
     args = ap.parse_args(argv)
 
     from physhmr.runtime.pipeline import Pipeline, PipelineConfig
@@ -125,7 +126,9 @@ def main(argv=None) -> int:
     teacher = DEFAULT_TEACHER if (DEFAULT_TEACHER / "manifest.json").is_file() else mlp_teacher_bundle(tmp / "teacher")
     out["teacher"] = str(teacher)
 
-    if estimator_kin_factory() is None or not args.video.is_file():
+    if args.only_memory:
+        pass
+    elif estimator_kin_factory() is None or not args.video.is_file():
         print(f"note: video runs skipped ({'no physhmr.runtime.kin' if estimator_kin_factory() is None else args.video})")
     else:
         for realtime in (False, True):
@@ -146,13 +149,14 @@ def main(argv=None) -> int:
                       f"pose {s['drops_pose']}; overruns {s['overruns']}; schedule skips {s['schedule_skips']}")
 
     # sim + policy per tick (track mode, synthetic walk)
-    opened, _ = synthetic_opened(procedural.walk(4.0))
-    s = Pipeline(opened, PipelineConfig(mode="track", teacher=str(teacher), progress=False)).run()
-    lat = s.latency_ms
-    out["track_synthetic"] = s.to_dict()
-    print(f"\n## track mode, synthetic walk: policy p50 {lat['policy']['p50']:.2f} p99 {lat['policy']['p99']:.2f} ms, "
-          f"sim p50 {lat['sim']['p50']:.2f} p99 {lat['sim']['p99']:.2f} ms, tick p50 {lat['tick']['p50']:.2f} ms, "
-          f"{s.fps:.0f} ticks/s")
+    if not args.only_memory:
+        opened, _ = synthetic_opened(procedural.walk(4.0))
+        s = Pipeline(opened, PipelineConfig(mode="track", teacher=str(teacher), progress=False)).run()
+        lat = s.latency_ms
+        out["track_synthetic"] = s.to_dict()
+        print(f"\n## track mode, synthetic walk: policy p50 {lat['policy']['p50']:.2f} p99 {lat['policy']['p99']:.2f} ms, "
+              f"sim p50 {lat['sim']['p50']:.2f} p99 {lat['sim']['p99']:.2f} ms, tick p50 {lat['tick']['p50']:.2f} ms, "
+              f"{s.fps:.0f} ticks/s")
 
     # memory over a long replay
     walk = procedural.walk(4.0)

@@ -3,8 +3,12 @@
 A recording is a zip file that ``numpy.load`` opens like any ``.npz``.  Its members are
 
 * ``meta.npy`` — a 0-d string: JSON header (format, version, fps, source, mode, bundle, fields);
-* ``<field>.<chunk>.npy`` — one member per field per chunk (``chunk`` = 00000, 00001, ...);
+* ``rows.<chunk>.npy`` — one member per chunk (``chunk`` = 00000, 00001, ...): a structured array
+  with one named field per entry of :data:`FIELDS` (``np.load(path)["rows.00000"]["qpos"]``);
 * ``summary.npy`` — JSON summary, written when the run closes cleanly.
+
+One member per chunk keeps the zip directory small (600 entries for 10 minutes), so appending stays
+cheap and memory stays flat however long the run.
 
 Rows are buffered and flushed as a new chunk at least every ``flush_s`` seconds of simulated time
 (1 s by default): the zip is reopened in append mode, the chunk's members written, the central
@@ -60,6 +64,8 @@ FIELDS: dict[str, tuple[tuple[int, ...], str]] = {
     "camera_T": ((4, 4), "float64"),    # T̂_c2w (humanoid units)
     "image_size": ((2,), "int32"),      # width, height of the source frame
 }
+
+ROW_DTYPE = np.dtype([(k, d, s) for k, (s, d) in FIELDS.items()])
 
 MODE_CODES = {"kinematic": 0, "track": 1, "v2a": 2, "standing": 3}
 FLAG_NAN_SKIPPED = 1       # a model output was non-finite: tick skipped, avatar held
@@ -131,9 +137,11 @@ class Recorder:
     def flush(self) -> None:
         if not self._rows["tick"]:
             return
+        rows = np.zeros(len(self._rows["tick"]), ROW_DTYPE)
+        for k in FIELDS:
+            rows[k] = np.stack(self._rows[k])
         with zipfile.ZipFile(self.path, "a", zipfile.ZIP_STORED) as zf:
-            for k, (shape, dtype) in FIELDS.items():
-                zf.writestr(f"{k}.{self.chunks:05d}.npy", _npy_bytes(np.stack(self._rows[k]).astype(dtype)))
+            zf.writestr(f"rows.{self.chunks:05d}.npy", _npy_bytes(rows))
         self._sync()
         self.chunks += 1
         self._rows = {k: [] for k in FIELDS}
@@ -219,13 +227,20 @@ def load_recording(path: str | Path) -> Recording:
         raise RecordingError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
     if meta.get("version") != VERSION:
         raise RecordingError(f"{path}: recording version {meta.get('version')!r}, this build reads {VERSION}")
-    chunk_ids = sorted({n.rsplit(".", 2)[1] for n in members if n.startswith("tick.")})
-    # a chunk counts only if every field of it is present (a crash mid-chunk drops that chunk)
-    chunk_ids = [c for c in chunk_ids if all(f"{k}.{c}.npy" in members for k in FIELDS)]
+    chunk_ids = sorted(n for n in members if n.startswith("rows.") and n.endswith(".npy"))
+    parts = []
+    for name in chunk_ids:
+        try:
+            rows = arr(members[name])
+        except ValueError as exc:
+            raise RecordingError(f"{path}: member {name} unreadable ({exc})") from None
+        missing = [k for k in FIELDS if k not in (rows.dtype.names or ())]
+        if missing:
+            raise RecordingError(f"{path}: member {name} lacks fields {missing}")
+        parts.append(rows)
     data = {}
     for k, (shape, dtype) in FIELDS.items():
-        parts = [arr(members[f"{k}.{c}.npy"]) for c in chunk_ids]
-        data[k] = np.concatenate(parts) if parts else np.zeros((0,) + shape, dtype)
+        data[k] = np.concatenate([r[k] for r in parts]).astype(dtype) if parts else np.zeros((0,) + shape, dtype)
     summary = json.loads(arr(members["summary.npy"]).item()) if "summary.npy" in members else None
     return Recording(path, meta, data, summary, recovered, len(chunk_ids))
 
