@@ -97,6 +97,19 @@ def synthetic_opened(clip, repeat: int = 1):
                         kin=ReferenceKin(clip), frames=clip.num_frames), clip
 
 
+class FixedDelayPose:
+    """The synthetic pose stage taking a fixed time (BlazePose's cost without its variance)."""
+
+    def __init__(self, inner, delay_s: float):
+        self.inner, self.delay_s = inner, delay_s
+
+    def process(self, frame):
+        t_end = time.perf_counter() + self.delay_s
+        r = self.inner.process(frame)
+        time.sleep(max(0.0, t_end - time.perf_counter()))
+        return r
+
+
 def run_video(video: Path, frames: int, realtime: bool, teacher: Path | None) -> dict:
     from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
     cfg = PipelineConfig(mode="track" if teacher else "kinematic", teacher=str(teacher) if teacher else None,
@@ -115,6 +128,7 @@ def main(argv=None) -> int:
     ap.add_argument("--long-seconds", type=float, default=120.0, help="simulated seconds of the memory run")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--only-memory", action="store_true", help="only part 4")
+    ap.add_argument("--pose-ms", type=float, default=19.0, help="pose time of the fixed-delay real-time run")
     args = ap.parse_args(argv)
 
     from physhmr.runtime.pipeline import Pipeline, PipelineConfig
@@ -147,6 +161,17 @@ def main(argv=None) -> int:
                 c = s["capture_to_command_ms"]
                 print(f"capture->command p50 {c['p50']:.1f} ms p99 {c['p99']:.1f} ms; drops capture {s['drops_capture']} "
                       f"pose {s['drops_pose']}; overruns {s['overruns']}; schedule skips {s['schedule_skips']}")
+
+    # the loop's own latency in real time: a pose stage taking BlazePose's idle-machine time
+    if not args.only_memory:
+        opened, _ = synthetic_opened(procedural.wave(6.0))
+        opened.source.realtime = True
+        opened.pose_stage = FixedDelayPose(opened.pose_stage, args.pose_ms / 1e3)
+        s = Pipeline(opened, PipelineConfig(mode="track", teacher=str(teacher), realtime=True, progress=False)).run()
+        out["realtime_fixed_pose"] = s.to_dict()
+        c = s.capture_to_command_ms
+        print(f"\n## real time, synthetic, pose stage {args.pose_ms:g} ms: {s.fps:.1f} ticks/s, capture->command "
+              f"p50 {c['p50']:.1f} p99 {c['p99']:.1f} ms, drops {s.drops_capture}, overruns {s.overruns}")
 
     # sim + policy per tick (track mode, synthetic walk)
     if not args.only_memory:
