@@ -7,6 +7,7 @@
    latency p50/p99, throughput (ticks/s) beside its bound 1000 / pose_ms, CPU use (cores busy);
 2. the same video in real time (paced at 30 fps), rendering off: capture -> command latency
    (frame capture to the PD targets handed to the driver), drops, overruns, achieved tick rate;
+2b. the loop's own real-time latency: a synthetic source with a pose stage of fixed time (--pose-ms);
 3. sim + policy per tick in track mode (synthetic walk; the teacher bundle of policies/teacher,
    or a random MLP of the teacher's shape 934-512-256-69 SiLU when none is exported yet);
 4. resident memory over a long replay (synthetic, track mode), sampled every 1000 ticks.
