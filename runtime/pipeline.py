@@ -33,28 +33,28 @@ from __future__ import annotations
 
 import logging
 import queue
-from collections import deque
 import threading
 import time
 import tomllib
+from collections import deque
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from physhmr.policies.bundle import BundleError, load_bundle
+from physhmr.policies.bundle import BundleError
 from physhmr.runtime import recording as recmod
+from physhmr.runtime.outputs import Outputs
 from physhmr.runtime.pose import PoseResult
 from physhmr.runtime.sources import Frame, Source, SourceError
 from physhmr.runtime.stages import (BlazePoseStage, CameraStage, CameraStageConfig, KinState, NonFiniteOutput, Pose,
                                     ReferenceState, StudentPolicy, TeacherPolicy, as_kin_state, blend_pose,
                                     check_finite, estimator_kin_factory, extrapolate, find_bundles, fixed_camera,
                                     kin_finite, standing_pose, student_fields)
-from physhmr.runtime.outputs import Outputs
 from physhmr.runtime.telemetry import LatencyStats, PlausibilityMeter
 from physhmr.sim import skeleton as sk
-from physhmr.sim.humanoid import HINGE_QPOS, NQ, ROOT_POS, ROOT_QUAT
+from physhmr.sim.humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT
 from physhmr.sim.motion import Kinematics
 from physhmr.sim.observations import BodyState
 from physhmr.sim.physics_spec import PHYSICS_SPEC

@@ -14,8 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from physhmr.sim.rays import project_points
 from physhmr.runtime.pose import SKELETON_EDGES
+from physhmr.sim.rays import project_points
 
 
 class RenderError(RuntimeError):

@@ -12,8 +12,10 @@ and a final ``{"summary": {...}}`` line (also printed at exit): p50/p99 of each 
 command latency, ticks, drops, overruns, skipped and reset ticks, mean plausibility.
 
 The plausibility meter uses ``sim/metrics.py`` over a sliding window of the avatar's own feet
-(ankle and toe bodies): foot sliding (mm/frame of horizontal motion while a foot is in contact,
-contact = within 3 cm of its standing height), foot height variance (mm²), ground penetration (mm).
+(ankle and toe bodies), heights taken relative to each body's standing height: foot sliding (mm/frame
+of horizontal motion while a foot is in contact — DESIGN.md's rule, < 5 cm up and < 1 cm/frame, applied
+to the avatar's own feet since live runs have no ground truth), foot height variance (mm²), ground
+penetration (mm).
 """
 
 from __future__ import annotations
@@ -40,8 +42,9 @@ def _standing_foot_heights() -> np.ndarray:
 class PlausibilityMeter:
     """Sliding-window FS / HV / penetration of the avatar's feet (``window`` ticks)."""
 
-    def __init__(self, window: int = 60, contact_margin: float = 0.03):
+    def __init__(self, window: int = 60, contact_margin: float = 0.05, contact_speed: float = 0.01):
         self.window = window
+        self.contact_speed = contact_speed
         self.feet: deque[np.ndarray] = deque(maxlen=window)
         self.rest = _standing_foot_heights()
         self.margin = contact_margin
@@ -60,7 +63,7 @@ class PlausibilityMeter:
         # floor reference: heights relative to each foot body's standing height
         rel = f.copy()
         rel[..., 2] -= self.rest
-        contact = rel[..., 2] < self.margin
+        contact = metrics.contact_mask(rel, height=self.margin, speed=self.contact_speed)
         out = {"fs_mm": round(metrics.foot_sliding(f, contact), 3),
                "hv_mm2": round(metrics.foot_height_variance(rel), 3),
                "pen_mm": round(metrics.penetration(rel), 3)}

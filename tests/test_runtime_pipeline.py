@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from physhmr.runtime import recording as recmod
-from physhmr.runtime.pipeline import OpenedSource, Pipeline, PipelineConfig, PipelineError, open_source
+from physhmr.runtime.pipeline import Pipeline, PipelineConfig, PipelineError, open_source
 from physhmr.runtime.recording import load_recording
-from physhmr.runtime.sources import Frame, Source, SourceError
+from physhmr.runtime.sources import Source, SourceError
 from physhmr.sim import procedural
 from physhmr.sim import skeleton as sk
 
@@ -236,7 +236,8 @@ def test_bad_inputs_name_themselves(tmp_path, wave):
 def test_ctrl_c_closes_recording_and_puts_the_rig_in_its_safe_state(tmp_path, wave):
     from physhmr.drivers.controller import RigController
     from pathlib import Path
-    rig_file = Path(__file__).resolve().parents[1] / "drivers" / "rigs" / "upper_body_dynamixel.toml"
+    # fake MIT motors on python-can's in-process virtual bus
+    rig_file = Path(__file__).resolve().parents[1] / "drivers" / "rigs" / "legs_can_mit.toml"
     rig = RigController.from_file(rig_file, fake=True)
     st = rig.start()
     assert st.ok, st.summary()
@@ -302,3 +303,22 @@ def test_toml_config(tmp_path):
         load_config(tmp_path / "bad.toml")
     with pytest.raises(PipelineError, match="config file not found"):
         load_config(tmp_path / "none.toml")
+
+
+def test_open_source_kinds(tmp_path):
+    import cv2
+    img = np.full((48, 64, 3), 90, np.uint8)
+    (tmp_path / "imgs").mkdir()
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / "imgs" / f"f{i}.png"), img)
+    w = cv2.VideoWriter(str(tmp_path / "v.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+    for _ in range(5):
+        w.write(img)
+    w.release()
+    cfg = PipelineConfig(progress=False)
+    o = open_source(str(tmp_path / "imgs"), cfg)
+    assert o.frames == 3 and o.description.startswith("images") and not o.live
+    o = open_source(str(tmp_path / "v.avi"), cfg)
+    assert o.description.startswith("video") and len(list(o.source)) == 5
+    cfg.realtime = True
+    assert open_source(str(tmp_path / "v.avi"), cfg).source.realtime  # files are paced in real time
