@@ -51,13 +51,21 @@ def _run(args) -> int:
         live = str(args.source).startswith(("webcam", "oak"))
         cfg.realtime = args.timing == "realtime" or (args.timing is None and (live or cfg.realtime))
         opened = open_source(args.source, cfg)
-        rig = None
+    except PipelineError as exc:
+        raise CLIError(str(exc)) from None
+    rig = None
+    try:
         if args.rig:
             from physhmr.drivers.cli import open_rig_from_args
             rig = open_rig_from_args(args)
         pipe = Pipeline(opened, cfg, rig=rig)
-    except PipelineError as exc:
-        raise CLIError(str(exc)) from None
+    except BaseException as exc:  # the rig is closed (safe state) whatever stopped the start-up
+        opened.source.close()
+        if rig is not None:
+            rig.close()
+        if isinstance(exc, PipelineError):
+            raise CLIError(str(exc)) from None
+        raise
     print(f"physhmr run: {opened.description}, mode {pipe.mode}, kin {pipe.kin_name}, "
           f"{'real time' if cfg.realtime else 'replay'}", file=sys.stderr)
     summary = pipe.run()  # Ctrl-C: outputs are closed and the rig made safe before it propagates
