@@ -134,3 +134,24 @@ def test_cli_registration_and_errors(tmp_path, capsys):
     assert "unknown source" in capsys.readouterr().err
     assert main(["export", "bvh", str(tmp_path / "none.npz")]) == 2
     assert "recording not found" in capsys.readouterr().err
+
+
+def test_runtime_never_imports_torch(tmp_path):
+    """The loop, its outputs and the CLI run without torch (onnxruntime only)."""
+    import subprocess
+    import sys
+    code = (
+        "import sys, physhmr.runtime.pipeline, physhmr.runtime.run_cli, physhmr.runtime.export, "
+        "physhmr.runtime.vmc, physhmr.runtime.outputs\n"
+        "sys.path.insert(0, 'tests')\n"
+        "from _runtime_helpers import synthetic\n"
+        "from physhmr.sim import procedural\n"
+        "from physhmr.runtime.pipeline import Pipeline, PipelineConfig\n"
+        f"cfg = PipelineConfig(mode='kinematic', record={str(tmp_path / 'r.npz')!r}, progress=False)\n"
+        "Pipeline(synthetic(procedural.wave(0.3))[0], cfg).run()\n"
+        "print(sorted(m for m in ('torch', 'tensorflow') if m in sys.modules))")
+    from pathlib import Path
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "[]"
