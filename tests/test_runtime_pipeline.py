@@ -231,6 +231,8 @@ def test_bad_inputs_name_themselves(tmp_path, wave):
         Pipeline(opened, PipelineConfig(mode="kinematic", calib=str(tmp_path / "calib.toml"), progress=False))
     with pytest.raises(PipelineError, match="mode 'fly'"):
         Pipeline(opened, PipelineConfig(mode="fly", progress=False))
+    with pytest.raises(PipelineError, match="source 'oak': no OAK device found"):
+        open_source("oak", cfg)
 
 
 def test_ctrl_c_closes_recording_and_puts_the_rig_in_its_safe_state(tmp_path, wave):
