@@ -118,6 +118,9 @@ class PipelineConfig:
     """Ticks over which the reference (re-acquire) and the output (reset) are blended."""
     reset_lift: float = 0.03
     """Clearance (m) above the floor of the lowest keypoint site after a fall reset."""
+    teleport_distance: float = 0.5
+    """A person (re)acquired farther than this (m, horizontally) from the avatar: the avatar is
+    reset to them (physics modes) instead of the teacher walking over."""
     camera_frames: int = 90
     """Frames tried for the static camera estimate before the default camera is used."""
     progress: bool = True
@@ -788,6 +791,13 @@ class Pipeline:
                 nxt = extrapolate(pa, pb, self.dt / span)
             else:
                 cur_ref = nxt = self._kin_hist[-1][1]
+            far = float(np.linalg.norm(cur_ref.root_pos[:2] - cur.root_pos[:2]))
+            if self._found_ticks == 1 and far > self.cfg.teleport_distance:
+                # (re)acquired far from the avatar: start there instead of walking over
+                t1 = tp()
+                self._reset_to(cur_ref, cur, why=f"person found {far:.2f} m from the avatar")
+                self._ref_prev = cur_ref.copy()
+                return 0.0, (tp() - t1) * 1e3, flags, mode_code, True
             if self._found_ticks <= self.cfg.blend_ticks and self._ref_prev is not None:
                 w = self._found_ticks / (self.cfg.blend_ticks + 1)  # resume smoothly from standing
                 nxt = blend_pose(standing_pose(self._ref_prev), nxt, w)
@@ -832,7 +842,7 @@ class Pipeline:
             reset = True
         return t_pol, (tp() - t1) * 1e3, flags, mode_code, reset
 
-    def _reset_to(self, target: Pose, before: Pose) -> None:
+    def _reset_to(self, target: Pose, before: Pose, why: str = "fall/divergence") -> None:
         """Teleport to ``target`` lifted clear of the floor; the output blends from ``before``."""
         _, _, sites = self.fk(target.root_pos[None], target.root_quat[None], target.hinges[None])
         lift = max(0.0, self.cfg.reset_lift + 0.012 - float(sites[0, :, 2].min()))
@@ -843,7 +853,7 @@ class Pipeline:
         self._out_blend = (np.concatenate([before.root_pos, before.root_quat, before.hinges]), self.cfg.blend_ticks)
         self.summary.resets += 1
         self.meter.reset()
-        log.info("tick %d: fall/divergence reset to the Kin pose (lifted %.3f m)", self._tick_index, lift)
+        log.info("tick %d: %s: reset to the Kin pose (lifted %.3f m)", self._tick_index, why, lift)
 
     def _finish(self, s: RunSummary) -> None:
         s.fps = s.ticks / s.wall_s if s.wall_s > 0 else 0.0

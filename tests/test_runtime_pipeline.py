@@ -324,3 +324,15 @@ def test_open_source_kinds(tmp_path):
     assert o.description.startswith("video") and len(list(o.source)) == 5
     cfg.realtime = True
     assert open_source(str(tmp_path / "v.avi"), cfg).source.realtime  # files are paced in real time
+
+
+def test_person_found_far_away_teleports_instead_of_walking(tmp_path, wave, teacher0):
+    far = wave.with_root_offset([2.0, 1.0, 0.0])  # the person stands 2.2 m from the avatar's start
+    opened, _ = synthetic(far)
+    s = _run(opened, mode="track", teacher=str(teacher0), record=str(tmp_path / "r.npz"), blend_ticks=4)
+    rec = load_recording(tmp_path / "r.npz")
+    assert s.resets == 1 and rec["flags"][0] & recmod.FLAG_RESET
+    # the simulated avatar is at the person from the first tick; only the output blends over
+    assert (rec["flags"][1:4] & recmod.FLAG_BLENDING).all()
+    d = np.linalg.norm(rec["body_pos"][6:, 0, :2] - far.root_pos[6:rec["body_pos"].shape[0], :2], axis=1)
+    assert d.max() < 0.1
