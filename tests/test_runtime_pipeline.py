@@ -305,6 +305,10 @@ def test_toml_config(tmp_path):
         load_config(tmp_path / "bad.toml")
     with pytest.raises(PipelineError, match="config file not found"):
         load_config(tmp_path / "none.toml")
+    # the shipped example lists every field at its default
+    from pathlib import Path
+    shipped = Path(__file__).resolve().parents[1] / "configs" / "run.toml"
+    assert load_config(shipped) == PipelineConfig()
 
 
 def test_open_source_kinds(tmp_path):
