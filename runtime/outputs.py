@@ -27,6 +27,7 @@ class Outputs:
         self.drops_render = 0
         self.render_ms = 0.0
         self.avatar_img = None
+        self.render_error = ""
         model = pipe.sim.model
         try:
             if cfg.record:
@@ -48,8 +49,12 @@ class Outputs:
                 import mujoco
                 self.render_data = mujoco.MjData(model)
             if cfg.out and cfg.render_avatar:
-                from physhmr.runtime.render import AvatarRenderer
-                self.avatar = AvatarRenderer(model, cfg.render_height, cfg.render_height)
+                from physhmr.runtime import render
+                try:
+                    self.avatar = render.AvatarRenderer(model, cfg.render_height, cfg.render_height)
+                except render.RenderError as exc:  # no GL here: the overlay still shows the input side
+                    log.warning("%s; the overlay shows the input and reprojected sites only", exc)
+                    self.render_error = str(exc)
             if cfg.view:
                 from physhmr.runtime.render import display_available
                 if display_available():

@@ -155,3 +155,21 @@ def test_runtime_never_imports_torch(tmp_path):
                          cwd=Path(__file__).resolve().parents[1])
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_overlay_without_gl_still_written(tmp_path, monkeypatch):
+    """No offscreen GL context: the overlay keeps the input side, the run goes on."""
+    import cv2
+
+    from physhmr.runtime import render
+
+    def no_gl(*a, **kw):
+        raise render.RenderError("offscreen rendering unavailable with MUJOCO_GL='egl': no device")
+    monkeypatch.setattr(render, "AvatarRenderer", no_gl)
+    clip = procedural.wave(0.5)
+    opened, _ = synthetic(clip)
+    s = Pipeline(opened, PipelineConfig(mode="kinematic", out=str(tmp_path / "o.mp4"), progress=False)).run()
+    cap = cv2.VideoCapture(str(tmp_path / "o.mp4"))
+    n, w = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+    cap.release()
+    assert n == s.ticks == clip.num_frames and w < 640  # the input (640x480 scaled to 360 high) alone
