@@ -35,18 +35,28 @@ def _hinv(root_quat: np.ndarray, nb: int) -> np.ndarray:
     return np.broadcast_to(h[:, None, :], (h.shape[0], nb, 4))
 
 
+def _rotate_many(hinv1: np.ndarray, *vecs: np.ndarray) -> list[np.ndarray]:
+    """Rotate several (N, k_i, 3) arrays by one (N, 4) quaternion per humanoid in one call."""
+    sizes = [v.shape[1] for v in vecs]
+    allv = np.concatenate(vecs, axis=1)
+    q = np.broadcast_to(hinv1[:, None, :], allv.shape[:2] + (4,))
+    out = quat_rotate(q, allv)
+    return np.split(out, np.cumsum(sizes)[:-1], axis=1)
+
+
 def self_obs(s: BodyState) -> np.ndarray:
     """PHC self observation (N, 358)."""
     root_pos = s.body_pos[:, 0]
     n = root_pos.shape[0]
-    hinv = _hinv(s.body_quat[:, 0], sk.NUM_BODIES)
-    rel = s.body_pos[:, 1:] - root_pos[:, None]
+    h1 = heading_quat_inv(s.body_quat[:, 0])
+    hinv = np.broadcast_to(h1[:, None, :], (n, sk.NUM_BODIES, 4))
+    pos, vel, ang = _rotate_many(h1, s.body_pos[:, 1:] - root_pos[:, None], s.body_vel, s.body_angvel)
     parts = [
         root_pos[:, 2:3],
-        quat_rotate(hinv[:, 1:], rel).reshape(n, -1),
+        pos.reshape(n, -1),
         quat_to_6d(quat_mul(hinv, s.body_quat)).reshape(n, -1),
-        quat_rotate(hinv, s.body_vel).reshape(n, -1),
-        quat_rotate(hinv, s.body_angvel).reshape(n, -1),
+        vel.reshape(n, -1),
+        ang.reshape(n, -1),
     ]
     return np.concatenate(parts, axis=1).astype(np.float32)
 
@@ -55,17 +65,22 @@ def task_obs(sim: BodyState, ref: BodyState) -> np.ndarray:
     """PHC imitation task observation (N, 576): reference vs simulated state, heading frame."""
     n = sim.body_pos.shape[0]
     root_quat = sim.body_quat[:, 0]
-    hinv = _hinv(root_quat, sk.NUM_BODIES)
+    h1 = heading_quat_inv(root_quat)
+    hinv = np.broadcast_to(h1[:, None, :], (n, sk.NUM_BODIES, 4))
     hq = np.broadcast_to(heading_quat(root_quat)[:, None, :], hinv.shape)
     diff_rot = quat_mul(ref.body_quat, quat_conj(sim.body_quat))
-    diff_rot_local = quat_mul(quat_mul(hinv, diff_rot), hq)
+    rots = np.concatenate([quat_mul(quat_mul(hinv, diff_rot), hq), quat_mul(hinv, ref.body_quat)], axis=1)
+    six = quat_to_6d(rots)
+    dp, dv, da, rp = _rotate_many(h1, ref.body_pos - sim.body_pos, ref.body_vel - sim.body_vel,
+                                  ref.body_angvel - sim.body_angvel, ref.body_pos - sim.body_pos[:, :1])
+    nb = sk.NUM_BODIES
     parts = [
-        quat_rotate(hinv, ref.body_pos - sim.body_pos).reshape(n, -1),
-        quat_to_6d(diff_rot_local).reshape(n, -1),
-        quat_rotate(hinv, ref.body_vel - sim.body_vel).reshape(n, -1),
-        quat_rotate(hinv, ref.body_angvel - sim.body_angvel).reshape(n, -1),
-        quat_rotate(hinv, ref.body_pos - sim.body_pos[:, :1]).reshape(n, -1),
-        quat_to_6d(quat_mul(hinv, ref.body_quat)).reshape(n, -1),
+        dp.reshape(n, -1),
+        six[:, :nb].reshape(n, -1),
+        dv.reshape(n, -1),
+        da.reshape(n, -1),
+        rp.reshape(n, -1),
+        six[:, nb:].reshape(n, -1),
     ]
     return np.concatenate(parts, axis=1).astype(np.float32)
 

@@ -18,19 +18,27 @@ def normalize(q: np.ndarray) -> np.ndarray:
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=-1)
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = aw * bw - ax * bx - ay * by - az * bz
+    out[..., 1] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 2] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 3] = aw * bz + ax * by - ay * bx + az * bw
+    return out
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
+    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
+    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    return out
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -39,8 +47,8 @@ def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     w = q[..., :1]
     u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * _cross(u, v)
+    return v + w * t + _cross(u, t)
 
 
 def quat_rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -95,8 +103,16 @@ def mat_to_quat(m: np.ndarray) -> np.ndarray:
 
 def quat_to_6d(q: np.ndarray) -> np.ndarray:
     """First two columns of the rotation matrix, flattened (..., 6) (Zhou et al.)."""
-    m = quat_to_mat(q)
-    return np.concatenate([m[..., :, 0], m[..., :, 1]], axis=-1)
+    q = normalize(q)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    out = np.empty(q.shape[:-1] + (6,))
+    out[..., 0] = 1 - 2 * (y * y + z * z)
+    out[..., 1] = 2 * (x * y + w * z)
+    out[..., 2] = 2 * (x * z - w * y)
+    out[..., 3] = 2 * (x * y - w * z)
+    out[..., 4] = 1 - 2 * (x * x + z * z)
+    out[..., 5] = 2 * (y * z + w * x)
+    return out
 
 
 def sixd_to_mat(d: np.ndarray) -> np.ndarray:
@@ -193,8 +209,10 @@ def unwrap_xyz(angles: np.ndarray) -> np.ndarray:
 
 def heading_angle(q: np.ndarray) -> np.ndarray:
     """Yaw of the body's forward (+x) axis projected on the floor."""
-    fwd = quat_rotate(q, np.broadcast_to([1.0, 0.0, 0.0], np.shape(q)[:-1] + (3,)))
-    return np.arctan2(fwd[..., 1], fwd[..., 0])
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    # first column of the rotation matrix: (1 - 2(y² + z²), 2(xy + wz), 2(xz - wy))
+    return np.arctan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
 
 
 def heading_quat(q: np.ndarray) -> np.ndarray:
