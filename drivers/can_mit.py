@@ -180,7 +180,20 @@ class CanMitDriver(Driver):
                 return
             self._handle(msg)
 
+    def _drain(self) -> None:
+        """Drop frames still queued from earlier traffic (answers to commands sent before now)."""
+        if self.bus is None:
+            return
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanError as e:
+                raise DriverError(f"{self.rig.port}: CAN receive failed: {e}", bus_lost=True) from None
+            if msg is None:
+                return
+
     def _broadcast(self, data: bytes, wait_s: float) -> set[int]:
+        self._drain()
         self._replied = set()
         for j in self.joints:
             self._send(j.id, data)
@@ -207,6 +220,9 @@ class CanMitDriver(Driver):
             raise DriverError("motors report faults: " + "; ".join(faulted),
                               tuple(self.joints[i].name for i in range(self.n) if self.fb.error[i]))
         replied = self._broadcast(ENTER_MOTOR_MODE, 0.1)
+        deadline = time.monotonic() + 0.1
+        while (self.state != STATE_ENABLED).any() and time.monotonic() < deadline:
+            self._collect(deadline, set(range(self.n)) | {-1})  # late answers: the newest state wins
         missing = [j.name for i, j in enumerate(self.joints) if i not in replied or self.state[i] != STATE_ENABLED]
         if missing:
             self.disable(Mode.DAMPING)

@@ -44,7 +44,8 @@ def _joint_table(rig: RigConfig) -> None:
                f" {math.degrees(j.max_velocity):>6.0f}")
 
 
-def check_rig(rig: RigConfig, *, fake: bool = False, fix: bool = False, fake_kwargs: dict | None = None) -> int:
+def check_rig(rig: RigConfig, *, fake: bool = False, fix: bool = False, reboot: bool = False,
+              fake_kwargs: dict | None = None) -> int:
     """Validate timing and settings, talk to every motor; prints a report, returns an exit code."""
     from . import dynamixel_tables as dxt
     problems: list[str] = []
@@ -104,10 +105,13 @@ def check_rig(rig: RigConfig, *, fake: bool = False, fix: bool = False, fake_kwa
                             flag[-1] += " (fixed)"
                     if s["hardware_error_status"]:
                         flag.append(f"hardware error: {dxt.hw_error_text(s['hardware_error_status'])} -> fix the cause, "
-                                    "then power-cycle or reboot the servo")
+                                    "then power-cycle or reboot the servo (--reboot)")
+                        if reboot:
+                            drv.reboot(j.id)
+                            flag[-1] += " (rebooted)"
                     _print(f"  id {j.id:>3} {j.name:<18} ok model, baud {baud}, return delay {rd} µs, op mode "
                            f"{s['operating_mode']}" + ("" if not flag else "  !! " + "; ".join(flag)))
-                    problems += [f"id {j.id} ('{j.name}'): {f}" for f in flag if not f.endswith("(fixed)")]
+                    problems += [f"id {j.id} ('{j.name}'): {f}" for f in flag if not f.endswith(("(fixed)", "(rebooted)"))]
                 drv.close()
         else:
             load = rig.can_bus_load()
@@ -243,6 +247,7 @@ def register(subparsers) -> None:
     c.add_argument("rig")
     c.add_argument("--fake-hardware", action="store_true")
     c.add_argument("--fix", action="store_true", help="write Return Delay Time 0 where it is not")
+    c.add_argument("--reboot", action="store_true", help="reboot servos that report a hardware error")
     c.set_defaults(func=_cmd_check)
     z = sub.add_parser("zero", help="make the current pose the rig's zero")
     z.add_argument("rig")
@@ -266,7 +271,7 @@ def _load(path: str) -> RigConfig:
 
 
 def _cmd_check(args) -> int:
-    return check_rig(_load(args.rig), fake=args.fake_hardware, fix=args.fix)
+    return check_rig(_load(args.rig), fake=args.fake_hardware, fix=args.fix, reboot=args.reboot)
 
 
 def _cmd_zero(args) -> int:

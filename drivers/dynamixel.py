@@ -3,15 +3,17 @@
 connect: open the port at the rig's baud, ping every id (one error lists every missing id and
 every model mismatch).  enable: torque off, position mode, gains, goal = present, torque on,
 then arm the servos' own Bus Watchdog (address 98, 20 ms units) so a hung host stops the rig.
-command: one GroupSyncWrite of goal positions.  read: one Sync Read of present current,
-velocity and position (addresses 126..135); each status packet is matched to its servo by id,
-so one silent servo makes only itself stale; a status with the alert bit triggers a read of
-Hardware Error Status (70).  Timeouts use a monotonic clock and a blocking ``select`` instead
+command: one GroupSyncWrite of goal positions.  read: one Sync Read of addresses 120..135
+(Realtime Tick, PWM, present current, velocity, position); each status packet is matched to
+its servo by id, so one silent servo makes only itself stale, and is time-stamped from its
+Realtime Tick, so a late reply is never mistaken for a fresh one; a status with the alert bit
+triggers a read of Hardware Error Status (70).  Timeouts use a monotonic clock and a blocking ``select`` instead
 of the SDK's busy-wait.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import select
 import time
@@ -42,7 +44,28 @@ class MonotonicPortHandler(sdk.PortHandler):
         self.packet_start_time = self.getCurrentTime()
         self.packet_timeout = self.tx_time_per_byte * packet_length + 2.0 * self.latency_ms + self.margin_ms
 
+    def _check_open(self):
+        if self.ser is None or not self.ser.is_open:
+            raise OSError(f"{self.port_name}: serial port is closed")
+
+    def _guard(self, fn, *a):
+        """Run a pyserial call; a port closed under us (adapter unplugged) becomes OSError."""
+        self._check_open()
+        try:
+            return fn(*a)
+        except (TypeError, ValueError, AttributeError) as e:
+            raise OSError(f"{self.port_name}: serial port is closed ({e})") from None
+
+    def clearPort(self):  # noqa: N802
+        self._guard(super().clearPort)
+
+    def writePort(self, packet):  # noqa: N802
+        return self._guard(super().writePort, packet)
+
     def readPort(self, length):  # noqa: N802
+        return self._guard(self._read, length)
+
+    def _read(self, length):
         if self.ser.in_waiting == 0:
             remaining = self.packet_timeout - self.getTimeSinceStart()
             if remaining > 0:
@@ -83,13 +106,26 @@ class DynamixelDriver(Driver):
         self.port: MonotonicPortHandler | None = None
         self.ph = StuffingPacketHandler()
         self.fb = Feedback.empty(self.n)
-        self.stats = {"rx_timeouts": 0, "rx_corrupt": 0, "reads": 0, "writes": 0}
+        self.stats = {"rx_timeouts": 0, "rx_corrupt": 0, "late_replies": 0, "reads": 0, "writes": 0}
+        self._tick_last: list[tuple[int, float] | None] = [None] * self.n
+        self._tick_seen = [0.0] * self.n
+        self._tick_offset = [0.0] * self.n
         self._write_goal: sdk.GroupSyncWrite | None = None
         self._write_torque: sdk.GroupSyncWrite | None = None
         self._sync_read_param = list(self.ids)
         self.models: dict[int, int] = {}
 
     # --- low level ---------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _config_timeouts(self, port):
+        """Setup traffic (ping, register reads/writes) is not time-critical: wait longer for it."""
+        saved = port.margin_ms
+        port.margin_ms = max(saved, 40.0)
+        try:
+            yield
+        finally:
+            port.margin_ms = saved
+
     def _name(self, dxl_id: int) -> str:
         return self.joints[self.ids.index(dxl_id)].name if dxl_id in self.ids else f"id {dxl_id}"
 
@@ -98,16 +134,41 @@ class DynamixelDriver(Driver):
             raise DriverError(f"{self.rig.port}: Dynamixel bus is not connected", bus_lost=True)
         return self.port
 
+    def _transact(self, dxl_id: int, inst: int, params: list[int], n_data: int) -> tuple[int, int, list[int]]:
+        """Send one instruction and wait for *its* status: the right id and exactly ``n_data`` bytes.
+
+        A status left over from an earlier request (late under load, or a sync-read reply) is
+        skipped instead of being read as this answer.  Returns (result, error, data).
+        """
+        port = self._require_port()
+        pkt = [0] * (10 + len(params))
+        pkt[4] = dxl_id
+        pkt[5] = (len(params) + 3) & 0xFF
+        pkt[6] = (len(params) + 3) >> 8
+        pkt[7] = inst
+        pkt[8:8 + len(params)] = params
+        with self._config_timeouts(port):
+            result = self.ph.txPacket(port, pkt)
+            if result != sdk.COMM_SUCCESS:
+                port.is_using = False
+                return result, 0, []
+            port.setPacketTimeout(11 + n_data)
+            while True:
+                rx, result = self.ph.rxPacket(port, False)
+                if result != sdk.COMM_SUCCESS:
+                    return result, 0, []
+                if rx[4] == dxl_id and (rx[5] | (rx[6] << 8)) == 4 + n_data:
+                    return result, rx[8], list(rx[9:9 + n_data])
+                self.stats["late_replies"] += 1
+
     def write(self, dxl_id: int, reg_name: str, value: int) -> None:
         """Write one register with retries; raises DriverError naming register, id and tries."""
-        port = self._require_port()
         r = REG[reg_name]
-        fn = {1: self.ph.write1ByteTxRx, 2: self.ph.write2ByteTxRx, 4: self.ph.write4ByteTxRx}[r.size]
-        raw = value & ((1 << (8 * r.size)) - 1)
+        data = list(dxt.le(value, r.size))
         last = ""
         for attempt in range(1, self.tries + 1):
             try:
-                result, error = fn(port, dxl_id, r.address, raw)
+                result, error, _ = self._transact(dxl_id, dxt.INST_WRITE, list(dxt.le(r.address, 2)) + data, 0)
             except (OSError, serial.SerialException) as e:
                 raise DriverError(f"{self.rig.port}: serial port failed while writing {reg_name}: {e}",
                                   (self._name(dxl_id),), bus_lost=True) from None
@@ -119,20 +180,18 @@ class DynamixelDriver(Driver):
                           f"failed after {self.tries} tries: {last}", (self._name(dxl_id),))
 
     def read_reg(self, dxl_id: int, reg_name: str) -> int:
-        port = self._require_port()
+        """Read one register with retries; raises DriverError naming register, id and tries."""
         r = REG[reg_name]
-        fn = {1: self.ph.read1ByteTxRx, 2: self.ph.read2ByteTxRx, 4: self.ph.read4ByteTxRx}[r.size]
         last = ""
         for attempt in range(1, self.tries + 1):
             try:
-                value, result, error = fn(port, dxl_id, r.address)
+                result, error, data = self._transact(dxl_id, dxt.INST_READ,
+                                                     list(dxt.le(r.address, 2) + dxt.le(r.size, 2)), r.size)
             except (OSError, serial.SerialException) as e:
                 raise DriverError(f"{self.rig.port}: serial port failed while reading {reg_name}: {e}",
                                   (self._name(dxl_id),), bus_lost=True) from None
             if result == sdk.COMM_SUCCESS and (error & 0x7F) == 0:
-                if r.signed and value >= 1 << (8 * r.size - 1):
-                    value -= 1 << (8 * r.size)
-                return int(value)
+                return dxt.from_le(bytes(data), r.signed)
             last = _result_text(self.ph, result, error & 0x7F)
         raise DriverError(f"read {reg_name} (addr {r.address}) from id {dxl_id} ('{self._name(dxl_id)}') "
                           f"failed after {self.tries} tries: {last}", (self._name(dxl_id),))
@@ -152,7 +211,8 @@ class DynamixelDriver(Driver):
             model_number, result, error = 0, sdk.COMM_RX_TIMEOUT, 0
             for _ in range(self.tries):
                 try:
-                    model_number, result, error = self.ph.ping(port, j.id)
+                    result, error, data = self._transact(j.id, dxt.INST_PING, [], 3)
+                    model_number = dxt.from_le(bytes(data[:2])) if result == sdk.COMM_SUCCESS else 0
                 except (OSError, serial.SerialException) as e:
                     raise DriverError(f"{self.rig.port}: serial port failed during ping: {e}", bus_lost=True) from None
                 if result == sdk.COMM_SUCCESS:
@@ -194,7 +254,7 @@ class DynamixelDriver(Driver):
             hw = self.read_reg(j.id, "hardware_error_status")
             if hw:
                 raise DriverError(f"id {j.id} ('{j.name}') reports hardware error ({dxt.hw_error_text(hw)}): "
-                                  "fix the cause, then reboot the servo (power cycle or `physhmr rig check --reboot`)",
+                                  "fix the cause, then reboot the servo (power cycle, or `physhmr rig check RIG --reboot`)",
                                   (j.name,))
             if self.read_reg(j.id, "operating_mode") != dxt.OP_MODE_POSITION:
                 self.write(j.id, "operating_mode", dxt.OP_MODE_POSITION)
@@ -261,17 +321,21 @@ class DynamixelDriver(Driver):
             sid, err = rx[4], rx[8]
             if sid not in pending or len(rx) < 9 + dxt.READ_BLOCK_LEN + 2:
                 continue
-            pending.discard(sid)
             data = bytes(rx[9:9 + dxt.READ_BLOCK_LEN])
             i = ids.index(sid)
+            sampled = self._sample_time(i, dxt.from_le(data[0:2]), time.monotonic())
+            if sampled is None:
+                self.stats["late_replies"] += 1
+                continue  # a late status from an earlier request: not this cycle's answer
+            pending.discard(sid)
             j = self.joints[i]
-            cur = dxt.from_le(data[0:2], True)
-            vel = dxt.from_le(data[2:6], True)
-            pos = dxt.from_le(data[6:10], True)
+            cur = dxt.from_le(data[6:8], True)
+            vel = dxt.from_le(data[8:12], True)
+            pos = dxt.from_le(data[12:16], True)
             self.fb.position[i] = j.from_motor(dxt.ticks_to_rad(pos))
             self.fb.velocity[i] = dxt.velocity_to_rad_s(vel) / (j.sign * j.gear)
             self.fb.effort[i] = cur * dxt.MODELS[j.model].current_unit_ma * 1e-3 * j.sign
-            self.fb.stamp[i] = time.monotonic()
+            self.fb.stamp[i] = sampled
             if err & dxt.ERR_ALERT:
                 alerts.append(i)
             elif self.fb.error[i]:
@@ -289,6 +353,29 @@ class DynamixelDriver(Driver):
             self.fb.error_text[i] = (f"hardware error: {dxt.hw_error_text(bits)}" if bits > 0
                                      else "hardware alert (status unreadable)")
         return self.fb
+
+    def _sample_time(self, i: int, tick: int, now: float) -> float | None:
+        """Host monotonic time at which servo i sampled a status, from its Realtime Tick (ms, 15 bit).
+
+        The servo clock's offset to the host is the smallest (arrival - tick) seen, allowed to
+        creep 1 ms/s for clock drift; a reply whose tick is not newer than the last accepted one
+        is a late answer to an earlier request and is rejected (None).
+        """
+        now_ms = now * 1e3
+        last = self._tick_last[i]
+        if last is None or now - self._tick_seen[i] > 10.0:
+            unwrapped = float(tick)
+            self._tick_offset[i] = now_ms - unwrapped
+        else:
+            d = (tick - last[0]) % dxt.REALTIME_TICK_WRAP
+            if d == 0 or d > dxt.REALTIME_TICK_WRAP // 2:
+                return None
+            unwrapped = last[1] + d
+            self._tick_offset[i] = min(self._tick_offset[i] + 1e-3 * (now_ms - self._tick_seen[i] * 1e3),
+                                       now_ms - unwrapped)
+        self._tick_last[i] = (tick, unwrapped)
+        self._tick_seen[i] = now
+        return (unwrapped + self._tick_offset[i]) / 1e3
 
     def disable(self, mode: Mode) -> None:
         if self.port is None or not self.port.is_open or self._write_torque is None:

@@ -42,7 +42,10 @@ _REGS = (
     Register("position_p_gain", 84, 2),
     Register("bus_watchdog", 98, 1, signed=True),  # 20 ms units; -1 (0xFF) after a timeout
     Register("goal_position", 116, 4, signed=True),
+    Register("realtime_tick", 120, 2),  # ms, wraps at 32768
     Register("moving", 122, 1),
+    Register("moving_status", 123, 1),
+    Register("present_pwm", 124, 2, signed=True),
     Register("present_current", 126, 2, signed=True),
     Register("present_velocity", 128, 4, signed=True),
     Register("present_position", 132, 4, signed=True),
@@ -52,9 +55,11 @@ _REGS = (
 REG: dict[str, Register] = {r.name: r for r in _REGS}
 CONTROL_TABLE_SIZE = 147
 
-# The block read every cycle: present current, velocity, position (addresses 126..135).
-READ_BLOCK_START = REG["present_current"].address
-READ_BLOCK_LEN = 10
+# The block read every cycle (addresses 120..135): Realtime Tick (when the servo sampled the data,
+# so a late status packet cannot pass for fresh), moving, moving status, PWM, current, velocity, position.
+READ_BLOCK_START = REG["realtime_tick"].address
+READ_BLOCK_LEN = 16
+REALTIME_TICK_WRAP = 32768
 
 TICKS_PER_REV = 4096
 CENTER_TICK = 2048

@@ -11,7 +11,8 @@ on, the transfer time of every packet at the configured baud, and the Return Del
 Injectable faults per servo (:meth:`FakeDynamixelBus.inject`):
 ``"silence"`` (the servo is gone: no replies, no actions), ``"crc"`` (its replies carry a bad
 CRC), ``"hardware_error"`` (Hardware Error Status set, torque off, alert bit in every status),
-``"slow"`` (replies delayed by ``delay_ms``).
+``"slow"`` (its replies leave ``delay_ms`` late while the bus goes on: a late status packet carries
+an old Realtime Tick, which is how the driver tells it from a fresh one).
 
 Every accepted goal write is logged with the fake's monotonic time and the servo's position
 then (``goal_log``), so tests can check velocity clamps and tracking from the servo's side.
@@ -19,6 +20,7 @@ then (``goal_log``), so tests can check velocity clamps and tracking from the se
 
 from __future__ import annotations
 
+import heapq
 import math
 import os
 import select
@@ -103,6 +105,8 @@ class FakeDynamixelBus:
         tty.setraw(self._master)
         self.port = os.ttyname(self._slave)
         self._buf = bytearray()
+        self._late: list[tuple[float, int, bytes]] = []  # (due, seq, packet) for slow servos
+        self._seq = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._last_update = time.monotonic()
@@ -156,8 +160,11 @@ class FakeDynamixelBus:
     # --- the servo loop ---------------------------------------------------------------------
     def _run(self) -> None:
         while not self._stop.is_set():
+            wait = self.tick_s
+            if self._late:
+                wait = max(0.0, min(wait, self._late[0][0] - time.monotonic()))
             try:
-                r, _, _ = select.select([self._master], [], [], self.tick_s)
+                r, _, _ = select.select([self._master], [], [], wait)
             except (OSError, ValueError):
                 return
             if r:
@@ -168,6 +175,9 @@ class FakeDynamixelBus:
                 self._buf += chunk
             with self._lock:
                 self._update(time.monotonic())
+            while self._late and self._late[0][0] <= time.monotonic():
+                _, _, late = heapq.heappop(self._late)
+                self._write_out(late)
             while True:
                 pkt = self._next_packet()
                 if pkt is None:
@@ -200,12 +210,11 @@ class FakeDynamixelBus:
             return
         self._last_update = now
         for s in self.servos.values():
-            if "silence" not in s.faults:
-                wd = s.reg("bus_watchdog")
-                if wd > 0 and s.watchdog_tripped_at is None and now - s.last_comm > wd * dxt.BUS_WATCHDOG_UNIT_MS / 1e3:
-                    s.watchdog_tripped_at = now
-                    s.set_reg("bus_watchdog", -1)
-                    s.set_reg("goal_position", int(round(s.position + s.reg("homing_offset"))))
+            wd = s.reg("bus_watchdog")  # a silent (cut-off) servo hears nothing either: its watchdog runs on
+            if wd > 0 and s.watchdog_tripped_at is None and now - s.last_comm > wd * dxt.BUS_WATCHDOG_UNIT_MS / 1e3:
+                s.watchdog_tripped_at = now
+                s.set_reg("bus_watchdog", -1)
+                s.set_reg("goal_position", int(round(s.position + s.reg("homing_offset"))))
             old = s.position
             homing = s.reg("homing_offset")
             if s.torque and s.reg("hardware_error_status") == 0 and s.watchdog_tripped_at is None:
@@ -220,25 +229,32 @@ class FakeDynamixelBus:
             err = s.reg("goal_position") - homing - s.position if s.torque else 0.0
             s.set_reg("present_current", int(max(-1000, min(1000, 2.0 * err))))
             s.set_reg("moving", int(abs(s.velocity) > 20))
+            s.set_reg("realtime_tick", int(now * 1000.0) % dxt.REALTIME_TICK_WRAP)
 
     def _wire(self, n_bytes: int) -> None:
         time.sleep(n_bytes * 10.0 / self.baud)
 
+    def _write_out(self, pkt: bytes) -> None:
+        try:
+            os.write(self._master, pkt)
+        except OSError:
+            return
+        self.stats["replies"] += 1
+
     def _reply(self, s: FakeServo, error: int, params: bytes = b"") -> None:
-        if s.faults.get("slow"):
-            time.sleep(s.faults["slow"].get("delay_ms", 50.0) / 1e3)
         if s.reg("hardware_error_status"):
             error |= dxt.ERR_ALERT
         pkt = bytearray(dxt.status_packet(s.id, error, params))
         if "crc" in s.faults:
             pkt[-1] ^= 0x5A
+        if "slow" in s.faults:
+            self._seq += 1
+            heapq.heappush(self._late, (time.monotonic() + s.faults["slow"].get("delay_ms", 50.0) / 1e3, self._seq,
+                                        bytes(pkt)))
+            return
         time.sleep(s.reg("return_delay_time") * dxt.RETURN_DELAY_UNIT_US * 1e-6)
         self._wire(len(pkt))
-        try:
-            os.write(self._master, bytes(pkt))
-        except OSError:
-            return
-        self.stats["replies"] += 1
+        self._write_out(bytes(pkt))
 
     def _handle(self, pkt: bytes) -> None:
         self.stats["packets"] += 1
@@ -323,7 +339,7 @@ class FakeDynamixelBus:
         for r in regs:
             if r.eeprom and s.torque:
                 return dxt.ERR_ACCESS
-            if r.name in ("model_number", "firmware_version", "hardware_error_status") or r.address >= 122:
+            if r.name in ("model_number", "firmware_version", "hardware_error_status", "realtime_tick") or r.address >= 122:
                 return dxt.ERR_ACCESS  # read-only
         values = {r.name: dxt.from_le(data[r.address - addr:r.address - addr + r.size], r.signed) for r in regs}
         if "goal_position" in values:

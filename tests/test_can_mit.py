@@ -132,6 +132,7 @@ def test_faults_silence_bad_frames_bus_off_and_motor_timeout(setup):
     _run(drv, cmd, 0.1)
     # silence: only that motor goes stale, and it disables itself by its CAN timeout
     fake.inject(2, "silence")
+    _run(drv, cmd, 0.02)  # replies already in flight still arrive
     t = time.monotonic()
     fb = _run(drv, cmd, 0.2)
     assert fb.stamp[1] < t and (np.delete(fb.stamp, 1) > t).all()

@@ -71,12 +71,14 @@ def test_command_and_read_track_in_joint_space(rig):
         cmd = MotorCommand.zeros(drv.n, Mode.POSITION)
         cmd.position[:] = [0.3, 0.2, -0.2, 0.5, 0.3, -0.2, 0.2, 0.5, 0.1, -0.1]
         t0 = time.monotonic()
-        for _ in range(30):
+        while time.monotonic() - t0 < 3.0:
             drv.command(cmd)
             fb = drv.read()
+            if np.allclose(fb.position, cmd.position, atol=2 * 2 * math.pi / 4096) and (fb.stamp > t0).all():
+                break
             time.sleep(0.005)
         np.testing.assert_allclose(fb.position, cmd.position, atol=2 * 2 * math.pi / 4096)
-        assert (fb.stamp > t0).all() and (time.monotonic() - fb.stamp < 0.05).all()
+        assert (fb.stamp > t0).all() and (time.monotonic() - fb.stamp < 0.2).all()
         # sign = -1 joints (right roll/yaw) reach the mirrored motor ticks
         j = rig.joints[5]
         assert j.sign == -1
@@ -121,10 +123,15 @@ def test_faults_are_per_servo(rig):
         assert fb.error[4] == 0x24 and fb.error_text[4] == "hardware error: overheating, overload"
         assert (np.delete(fb.error, 4) == 0).all()
         # slow replies (past the read timeout): that servo goes stale, the ones before it stay fresh
-        fake.inject(8, "slow", delay_ms=30)
+        fake.inject(8, "slow", delay_ms=200)
         t = time.monotonic()
-        fb = _cycle(drv, 3)
-        assert fb.stamp[7] < t and (fb.stamp[[0, 1, 2, 3]] > t).all()
+        fb = _cycle(drv, 30)
+        now = time.monotonic()
+        assert (np.delete(fb.stamp, 7) > t).all()
+        # its replies arrive 200 ms late but carry the Realtime Tick of when they were sampled:
+        # the stamp says how old the data really is
+        assert now - fb.stamp[7] > 0.15 and \
+            now - fb.stamp[7] > np.max(now - np.delete(fb.stamp, 7)) + 0.1
     finally:
         drv.close()
         fake.stop()

@@ -18,10 +18,11 @@ def test_bundled_dynamixel_rig_loads():
     assert sum(isinstance(j.source, LimbSource) for j in rig.joints) == 8
     assert sum(isinstance(j.source, RotationSource) for j in rig.joints) == 2
     assert rig.safety.safe_mode == "torque_off" and rig.safety.motor_watchdog_ms == 100
-    # 10 servos: sync write 14 + 10*5 = 64 B, sync read 14 + 10 = 24 B, 10 replies of 21 B = 298 B = 2980 bits
-    assert rig.dynamixel_cycle_s() == pytest.approx(2980 / 1e6)
-    # factory 57600 baud and 500 µs return delay: 2980/57600 + 10 * 0.5 ms = 56.7 ms > 33.3 ms (30 Hz)
-    assert rig.dynamixel_cycle_s(57600, 500) == pytest.approx(2980 / 57600 + 0.005)
+    # 10 servos: sync write 14 + 10*5 = 64 B, sync read 14 + 10 = 24 B, 10 replies of 11 + 16 = 27 B
+    # = 358 B = 3580 bits
+    assert rig.dynamixel_cycle_s() == pytest.approx(3580 / 1e6)
+    # factory 57600 baud and 500 µs return delay: 3580/57600 + 10 * 0.5 ms = 67.2 ms > 33.3 ms (30 Hz)
+    assert rig.dynamixel_cycle_s(57600, 500) == pytest.approx(3580 / 57600 + 0.005)
     assert rig.dynamixel_cycle_s(57600, 500) > 1 / 30
 
 
@@ -114,8 +115,8 @@ def test_errors_name_file_field_and_value():
 
     raw = _dxl()
     raw["rig"]["rate_hz"] = 400
-    # 10 servos at 1 Mbps take 2.98 ms: at most 0.8 / 2.98 ms = 268 Hz
-    _bad(raw, r"rig\.rate_hz = 400.0: .* use at most 268 Hz")
+    # 10 servos at 1 Mbps take 3.58 ms: at most 0.8 / 3.58 ms = 223 Hz
+    _bad(raw, r"rig\.rate_hz = 400.0: .* use at most 223 Hz")
 
     raw = _dxl()
     del raw["rig"]["port"]
