@@ -56,12 +56,16 @@ class SyntheticMotion:
             q[H[f"{side}_Ankle_x"]] = 0.08 * a * c
         return np.clip(q, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
 
-    def frame(self, t: float, **flags) -> HumanoidFrame:
+    def frame(self, t: float, offsets: dict[str, float] | None = None, **flags) -> HumanoidFrame:
+        """The humanoid at time t; ``offsets`` adds to named hinges (e.g. a sudden jump in a test)."""
         d = self.data
         d.qpos[:] = 0.0
         d.qpos[2] = 1.0
         d.qpos[3] = 1.0
-        d.qpos[HINGE_QPOS] = self.hinges(t)
+        q = self.hinges(t)
+        for name, v in (offsets or {}).items():
+            q[H[name]] += v
+        d.qpos[HINGE_QPOS] = np.clip(q, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
         mujoco.mj_kinematics(self.model, d)
         return HumanoidFrame.from_mujoco(self.model, d, t, **flags)
 

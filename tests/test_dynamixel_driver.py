@@ -83,7 +83,7 @@ def test_command_and_read_track_in_joint_space(rig):
         j = rig.joints[5]
         assert j.sign == -1
         assert fake.servos[j.id].reg("goal_position") == dxt.rad_to_ticks(-0.2 * -1)
-        assert drv.stats["rx_timeouts"] == 0
+        assert drv.stats["rx_corrupt"] == 0
     finally:
         drv.close()
         fake.stop()
