@@ -72,7 +72,9 @@ class FakeDynamixelBus:
     """A bus of fake X-series servos behind a pty; ``port`` is the path a driver opens."""
 
     def __init__(self, servos: dict[int, str], *, baud: int = 1_000_000, return_delay: int = 0,
-                 tau_s: float = 0.015, initial_ticks: dict[int, float] | None = None, tick_s: float = 0.005):
+                 tau_s: float = 0.015, initial_ticks: dict[int, float] | None = None, tick_s: float = 0.005,
+                 servo_baud: dict[int, int] | None = None):
+        """``servo_baud``: servos set to another baud than the bus (e.g. factory 57600) hear only noise."""
         self.baud = baud
         self.tick_s = tick_s
         self._lock = threading.RLock()
@@ -84,7 +86,7 @@ class FakeDynamixelBus:
             s.set_reg("model_number", model.number)
             s.set_reg("firmware_version", 48)
             s.set_reg("id", sid)
-            s.set_reg("baud_rate", dxt.BAUD_INDEX[baud])
+            s.set_reg("baud_rate", dxt.BAUD_INDEX[(servo_baud or {}).get(sid, baud)])
             s.set_reg("return_delay_time", return_delay)
             s.set_reg("operating_mode", dxt.OP_MODE_POSITION)
             s.set_reg("velocity_limit", dxt.rad_s_to_velocity(model.max_velocity))
@@ -325,7 +327,7 @@ class FakeDynamixelBus:
 
     def _alive(self, sid: int, now: float) -> FakeServo | None:
         s = self.servos.get(sid)
-        if s is None or "silence" in s.faults:
+        if s is None or "silence" in s.faults or s.reg("baud_rate") != dxt.BAUD_INDEX[self.baud]:
             return None
         s.last_comm = now
         return s

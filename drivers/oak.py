@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 log = logging.getLogger("physhmr.drivers.oak")
+GRAVITY = 9.80665
 
 try:  # the runtime's Source frame type, when it exists
     from physhmr.runtime.sources import Frame  # type: ignore[attr-defined]
@@ -109,7 +110,11 @@ class ImuOrientation:
         self.r_world_imu = quat_to_matrix(w, x, y, z)
 
     def add_accelerometer(self, a: np.ndarray, t: float) -> None:
+        """Low-pass the accelerometer; samples far from 1 g (knocks, fast motion) are not gravity."""
         a = np.asarray(a, dtype=np.float64)
+        if abs(np.linalg.norm(a) - GRAVITY) > 0.25 * GRAVITY:
+            self._t_acc = t if self._t_acc is not None else None
+            return
         if self._acc is None:
             self._acc = a.copy()
         else:

@@ -508,6 +508,10 @@ def parse_rig(raw: dict, path: str = "<rig>") -> RigConfig:
                                                 f"use at most {max_rate:.0f} Hz")
     else:
         cycle = cfg.dynamixel_cycle_s()
+        if baud < 1_000_000:
+            raise c.err("rig.baud", baud, f"must be >= 1000000: one sync write + sync read of {len(joints)} servos "
+                                          f"takes {1e3 * cycle:.0f} ms at {baud} baud and cannot make 30 Hz; set the "
+                                          "servos to 1 Mbps (Baud Rate, addr 8 = 3) in Dynamixel Wizard 2.0")
         if cycle > 0.8 / rate_hz:
             raise c.err("rig.rate_hz", rate_hz,
                         f"one sync write + sync read of {len(joints)} servos takes {1e3 * cycle:.1f} ms at {baud} baud; "

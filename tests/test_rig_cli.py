@@ -1,0 +1,75 @@
+"""``physhmr rig check|zero|demo`` and the runtime's --rig helper, against the fakes."""
+
+import argparse
+
+import pytest
+
+from physhmr.drivers import cli
+from physhmr.drivers import dynamixel_tables as dxt
+from physhmr.drivers.rig import RigConfigError, bundled_rig, load_rig
+from physhmr.drivers.testing import rig_dict
+
+
+def test_check_passes_on_fakes(capsys):
+    for name in ("upper_body_dynamixel", "legs_can_mit"):
+        assert cli.main(["rig", "check", str(bundled_rig(name)), "--fake-hardware"]) == 0
+        out = capsys.readouterr().out
+        assert out.rstrip().endswith("OK")
+    assert "bus load at 200 Hz: 66.2 %" in out
+
+
+def test_check_flags_factory_settings_and_says_how_to_fix(capsys):
+    rig = load_rig(bundled_rig("upper_body_dynamixel"))
+    # servos with the factory 500 µs return delay
+    code = cli.check_rig(rig, fake=True, fake_kwargs={"return_delay": dxt.FACTORY_RETURN_DELAY})
+    out = capsys.readouterr().out
+    assert code == 1 and "return delay 500 µs -> set addr 9 = 0" in out and "FAIL" in out
+    # --fix writes Return Delay Time 0
+    assert cli.check_rig(rig, fake=True, fix=True, fake_kwargs={"return_delay": dxt.FACTORY_RETURN_DELAY}) == 0
+    assert "(fixed)" in capsys.readouterr().out
+    # two servos still at the factory 57600 baud do not answer at 1 Mbps
+    code = cli.check_rig(rig, fake=True, fake_kwargs={"servo_baud": {3: 57600, 7: 57600}})
+    out = capsys.readouterr().out
+    assert code == 1
+    assert "id 3 ('l_shoulder_yaw')" in out and "id 7 ('r_shoulder_yaw')" in out
+    assert "Baud Rate (addr 8) = 3 (1 Mbps) and Return Delay Time (addr 9) = 0" in out
+
+
+def test_rig_file_below_1mbps_is_refused(tmp_path, capsys):
+    text = bundled_rig("upper_body_dynamixel").read_text().replace("baud = 1000000", "baud = 57600")
+    p = tmp_path / "slow.toml"
+    p.write_text(text)
+    with pytest.raises(RigConfigError, match=r"rig\.baud = 57600: must be >= 1000000: .* takes 62 ms"):
+        load_rig(p)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["rig", "check", str(p)])
+    assert e.value.code == 2 and "slow.toml: rig.baud = 57600" in capsys.readouterr().err
+
+
+def test_zero_needs_yes_and_zeroes(capsys):
+    path = str(bundled_rig("legs_can_mit"))
+    assert cli.main(["rig", "zero", path, "--fake-hardware"]) == 2
+    assert "--yes" in capsys.readouterr().out
+    assert cli.main(["rig", "zero", path, "--fake-hardware", "--yes"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("zeroed") == 12 and "OK" in out
+    assert cli.main(["rig", "zero", str(bundled_rig("upper_body_dynamixel")), "--fake-hardware", "--yes"]) == 0
+    assert capsys.readouterr().out.count("homing offset") == 10
+
+
+def test_demo_and_runtime_helper(capsys):
+    assert cli.main(["rig", "demo", str(bundled_rig("legs_can_mit")), "--fake-hardware", "--seconds", "0.5"]) == 0
+    parser = argparse.ArgumentParser()
+    cli.add_rig_arguments(parser)
+    assert cli.open_rig_from_args(parser.parse_args([])) is None
+    args = parser.parse_args(["--rig", str(bundled_rig("upper_body_dynamixel")), "--fake-hardware"])
+    rig = cli.open_rig_from_args(args)
+    try:
+        assert rig.status().ok
+    finally:
+        rig.close()
+    bad = parser.parse_args(["--rig", "/nonexistent/rig.toml"])
+    with pytest.raises(SystemExit) as e:
+        cli.open_rig_from_args(bad)
+    assert e.value.code == 2
+    assert rig_dict("legs_can_mit")["rig"]["bus"] == "can_mit"
