@@ -108,6 +108,8 @@ class FakeDynamixelBus:
         self.port = os.ttyname(self._slave)
         self._buf = bytearray()
         self._late: list[tuple[float, int, bytes]] = []  # (due, seq, packet) for slow servos
+        self._pending_s = 0.0
+        self._out = bytearray()
         self._seq = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -233,9 +235,6 @@ class FakeDynamixelBus:
             s.set_reg("moving", int(abs(s.velocity) > 20))
             s.set_reg("realtime_tick", int(now * 1000.0) % dxt.REALTIME_TICK_WRAP)
 
-    def _wire(self, n_bytes: int) -> None:
-        time.sleep(n_bytes * 10.0 / self.baud)
-
     def _write_out(self, pkt: bytes) -> None:
         try:
             os.write(self._master, pkt)
@@ -254,14 +253,29 @@ class FakeDynamixelBus:
             heapq.heappush(self._late, (time.monotonic() + s.faults["slow"].get("delay_ms", 50.0) / 1e3, self._seq,
                                         bytes(pkt)))
             return
-        time.sleep(s.reg("return_delay_time") * dxt.RETURN_DELAY_UNIT_US * 1e-6)
-        self._wire(len(pkt))
-        self._write_out(bytes(pkt))
+        # the reply goes out after the return delay and its own wire time; these add up on the bus and
+        # are slept once per instruction (in _flush) to keep the fake's timing overhead small
+        self._pending_s += s.reg("return_delay_time") * dxt.RETURN_DELAY_UNIT_US * 1e-6 + len(pkt) * 10.0 / self.baud
+        self._out += pkt
+
+    def _flush(self) -> None:
+        if self._pending_s > 0:
+            time.sleep(self._pending_s)
+        self._pending_s = 0.0
+        if self._out:
+            self._write_out(bytes(self._out))
+            self._out.clear()
 
     def _handle(self, pkt: bytes) -> None:
         self.stats["packets"] += 1
         self.raw_in.append(pkt)
-        self._wire(len(pkt))  # the instruction's own time on the wire
+        self._pending_s = len(pkt) * 10.0 / self.baud  # the instruction's own time on the wire
+        try:
+            self._handle_inner(pkt)
+        finally:
+            self._flush()
+
+    def _handle_inner(self, pkt: bytes) -> None:
         dxl_id = pkt[4]
         crc = pkt[-2] | (pkt[-1] << 8)
         payload = dxt.unstuff(pkt[7:-2])
