@@ -6,8 +6,9 @@ orientation from the IMU: the fused rotation vector where the IMU has one (BNO08
 low-passed accelerometer for boards with a BMI270 (gravity only, heading set to 0).  The IMU
 orientation is carried to the camera frame with the calibration's IMU-to-camera extrinsics.
 
-Frames use the OpenCV camera convention (x right, y down, z forward).  ``Frame.imu_rotation``
-is ``R_world_cam``: camera-frame vectors to a gravity-aligned world frame (z up).
+Frames (``physhmr.runtime.sources.Frame``) use the OpenCV camera convention (x right, y down,
+z forward).  ``Frame.imu_rotation`` is ``R_world_cam``: camera-frame vectors to a
+gravity-aligned world frame (z up), as the runtime's Frame documents.
 
 With no device attached, :class:`OakSource` raises :class:`OakUnavailable` at once (device
 enumeration takes well under a second) instead of blocking in ``dai.Device()``.  Host-only
@@ -20,28 +21,16 @@ import datetime
 import logging
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
 log = logging.getLogger("physhmr.drivers.oak")
 GRAVITY = 9.80665
 
-try:  # the runtime's Source frame type, when it exists
-    from physhmr.runtime.sources import Frame  # type: ignore[attr-defined]
-except ImportError:  # pragma: no cover - depends on the runtime's progress
-    @dataclass
-    class Frame:
-        """One camera frame (compatible with ``physhmr.runtime.sources.Frame``)."""
-
-        image: np.ndarray  # (H, W, 3) BGR uint8
-        timestamp: float  # seconds (device clock for OAK)
-        index: int
-        K: np.ndarray | None = None  # (3, 3)
-        imu_rotation: np.ndarray | None = None  # (3, 3) R_world_cam
+from physhmr.runtime.sources import Frame, Source, SourceError
 
 
-class OakUnavailable(RuntimeError):
+class OakUnavailable(SourceError):
     """No OAK device can be used (none attached, or depthai cannot reach it)."""
 
 
@@ -145,16 +134,23 @@ def available_devices() -> list:
     return list(dai.Device.getAllAvailableDevices())
 
 
-class OakSource:
-    """Frames from an OAK colour camera (or, with ``replay=``, from a video through a host pipeline)."""
+class OakSource(Source):
+    """Frames from an OAK colour camera (or, with ``replay=``, from a video through a host pipeline).
+
+    A ``physhmr.runtime.sources.Source``: iterate it (resampled to ``fps`` by timestamp), or call
+    :meth:`read` for the next captured frame.  Timestamps are the device clock, in seconds since
+    the first frame (``t0_device`` keeps the device time of that frame).
+    """
 
     def __init__(self, size: tuple[int, int] = (1280, 720), fps: float = 30.0, *, device_id: str | None = None,
                  imu: bool = True, replay: str | None = None, calibration=None, resize_mode: str = "crop",
-                 frame_timeout_s: float = 1.0):
+                 frame_timeout_s: float = 1.0, resample_fps: float | None = None):
+        super().__init__(fps=resample_fps, realtime=False)
         import depthai as dai
         self.dai = dai
+        self.t0_device: float | None = None
         self.size = (int(size[0]), int(size[1]))
-        self.fps = float(fps)
+        self.camera_fps = float(fps)
         self.frame_timeout_s = frame_timeout_s
         self.index = 0
         self.device = None
@@ -177,7 +173,7 @@ class OakSource:
             cam = self.pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_A)
             mode = {"crop": dai.ImgResizeMode.CROP, "stretch": dai.ImgResizeMode.STRETCH,
                     "letterbox": dai.ImgResizeMode.LETTERBOX}[resize_mode]
-            out = cam.requestOutput(self.size, dai.ImgFrame.Type.BGR888i, mode, self.fps)
+            out = cam.requestOutput(self.size, dai.ImgFrame.Type.BGR888i, mode, self.camera_fps)
             if imu:
                 self.imu_kind = self.device.getConnectedIMU()
                 node = self.pipeline.create(dai.node.IMU)
@@ -194,7 +190,7 @@ class OakSource:
             node.setReplayVideoFile(replay)
             node.setOutFrameType(dai.ImgFrame.Type.BGR888i)
             node.setLoop(False)
-            node.setFps(self.fps)
+            node.setFps(self.camera_fps)
             node.setSize(self.size)
             out = node.out
             if calibration is not None:
@@ -236,19 +232,24 @@ class OakSource:
                 self.orientation.add_packets(m)
         image = msg.getCvFrame()
         if image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(f"OAK frame has shape {image.shape}; expected (H, W, 3) BGR")
+            raise SourceError(f"OAK frame {self.index}: shape {image.shape}, expected (H, W, 3) BGR")
+        t_dev = msg.getTimestampDevice().total_seconds()
+        if self.t0_device is None:
+            self.t0_device = t_dev
         frame = Frame(image=np.ascontiguousarray(image, dtype=np.uint8),
-                      timestamp=msg.getTimestampDevice().total_seconds(),
+                      timestamp=t_dev - self.t0_device,
                       index=self.index,
                       K=None if self.K is None else self.K.copy(),
-                      imu_rotation=None if self.orientation is None else self.orientation.camera_rotation())
+                      imu_rotation=None if self.orientation is None else self.orientation.camera_rotation(),
+                      source_index=self.index)
         self.index += 1
         return frame
 
-    def __iter__(self):
+    def _raw(self):
         while True:
             f = self.read()
             if f is None:
+                self._end(f"OAK: stream ended after {self.index} frames")
                 return
             yield f
 

@@ -12,6 +12,7 @@ dai = pytest.importorskip("depthai")
 
 from physhmr.drivers.oak import (Frame, ImuOrientation, OakSource, OakUnavailable, gravity_rotation,  # noqa: E402
                                  rescale_intrinsics)
+from physhmr.runtime.sources import Source  # noqa: E402
 
 K_FULL = np.array([[1000.0, 0.0, 960.0], [0.0, 1000.0, 540.0], [0.0, 0.0, 1.0]])
 
@@ -64,6 +65,7 @@ def test_replay_pipeline_frames(tmp_path):
     path = tmp_path / "clip.mp4"
     _video(path)
     with OakSource(size=(320, 240), fps=30, replay=str(path), calibration=_calibration()) as src:
+        assert isinstance(src, Source)
         frames = list(src)
     assert len(frames) == 24
     f0 = frames[0]
@@ -76,7 +78,8 @@ def test_replay_pipeline_frames(tmp_path):
     # device timestamps at 30 fps
     ts = np.array([f.timestamp for f in frames])
     dt = np.diff(ts)
-    assert np.all(dt > 0) and abs(np.median(dt) - 1 / 30) < 0.01
+    assert ts[0] == 0.0 and np.all(dt > 0) and abs(np.median(dt) - 1 / 30) < 0.01
+    assert src.end_reason == "OAK: stream ended after 24 frames"
     # intrinsics from the calibration, rescaled to 320x240 (crop): s = 2/9, cx = 160, cy = 120
     np.testing.assert_allclose(f0.K, [[2000 / 9, 0, 160], [0, 2000 / 9, 120], [0, 0, 1]], atol=1e-4)
     assert f0.imu_rotation is None  # no IMU packets in a replay
