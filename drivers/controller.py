@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Driver, DriverError, Feedback, Mode
+from .base import Driver, DriverError, Feedback
 from .retarget import HumanoidFrame, Retargeter
 from .rig import RigConfig, load_rig
 from .safety import FaultKind, FaultRecord, SafetyLayer, State
@@ -111,7 +111,6 @@ class RigController:
         self._stop = threading.Event()
         self._fb = Feedback.empty(len(rig.joints))
         self._connected = False
-        self._enabled = False
         self.bus_lost = False
         self._cycles = 0
         self._lat = np.zeros(512)
@@ -143,7 +142,6 @@ class RigController:
                     self.driver.connect()
                     self._connected = True
                 self.driver.enable()
-                self._enabled = True
                 deadline = time.monotonic() + timeout_s
                 while True:
                     fb = self.driver.read()
@@ -214,7 +212,6 @@ class RigController:
             except Exception as e:  # noqa: BLE001 - close must never raise
                 log.error("%s: error while closing: %s", self.rig.name, e)
             self._connected = False
-            self._enabled = False
         if self.safety.state is not State.ESTOP:
             self.safety._enter(State.IDLE, "closed")
         if self.fake is not None:
@@ -269,7 +266,6 @@ class RigController:
         self.driver.command(cmd)
         fb = self.driver.read()
         self._fb = fb.copy()
-        self._enabled = cmd.mode is Mode.POSITION or self._enabled
 
     def _loop(self) -> None:
         next_t = time.monotonic()

@@ -414,9 +414,4 @@ class DynamixelDriver(Driver):
             raise DriverError(f"reboot id {dxl_id} failed: {_result_text(self.ph, result, error)}", (self._name(dxl_id),))
 
 
-def cycle_budget(rig: RigConfig, baud: int | None = None, return_delay_us: float | None = None) -> float:
-    """Seconds one write + read cycle needs on the wire (see ``RigConfig.dynamixel_cycle_s``)."""
-    return rig.dynamixel_cycle_s(baud, return_delay_us)
-
-
-__all__ = ["DynamixelDriver", "MonotonicPortHandler", "StuffingPacketHandler", "cycle_budget"]
+__all__ = ["DynamixelDriver", "MonotonicPortHandler", "StuffingPacketHandler"]

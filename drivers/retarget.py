@@ -27,7 +27,7 @@ import numpy as np
 from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk
 
-from .rig import HingeSource, LimbConfig, LimbSource, RigConfig, RotationSource
+from .rig import LIMB_KINDS, HingeSource, LimbConfig, LimbSource, RigConfig, RotationSource
 
 _SINGULAR = 0.05  # |cos| below this: the dependent angle is ill-defined; keep the last value
 
@@ -171,7 +171,6 @@ class Retargeter:
                     rots[key] = euler_decompose(rot.quat_to_mat(q_rel), s.order)
                 a = float(rots[key][s.order.index(s.axis)])
             elif isinstance(s, LimbSource):
-                from .rig import LIMB_KINDS
                 a = float(limbs[s.limb][LIMB_KINDS[self.rig.limbs[s.limb].kind].index(s.dof)])
             else:  # pragma: no cover - the loader admits no other source
                 raise TypeError(f"joint {j.name}: unknown source {s!r}")

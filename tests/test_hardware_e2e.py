@@ -98,8 +98,23 @@ def check_velocity_clamp(rc, fake, since):
     return any_at_limit
 
 
+class HostStalled(Exception):
+    """The host stalled so often that tracking cannot be judged (not a tracking failure)."""
+
+
 @pytest.mark.parametrize("name", ["upper_body_dynamixel", "legs_can_mit"])
 def test_end_to_end_tracking_and_velocity_clamp(name):
+    # up to three runs, only when the machine stalled too often to judge; any tracking, clamp or
+    # state failure fails at once
+    for attempt in range(3):
+        try:
+            return _tracking_run(name)
+        except HostStalled as e:
+            last = e
+    pytest.fail(f"{last} in 3 runs")
+
+
+def _tracking_run(name):
     rc, fake = make(name)
     motion = SyntheticMotion(freq_hz=0.2)
     try:
@@ -108,6 +123,8 @@ def test_end_to_end_tracking_and_velocity_clamp(name):
         assert st.ok, st.faults
         hist = drive(rc, motion, RAMP_S + 3.0)
         st = rc.status()
+        if any(f.kind.value == "host_stall" for f in st.faults):
+            raise HostStalled(f"the control loop itself stalled past the motor watchdog ({name})")
         assert st.state in ("active", "ramp", "hold") and not st.estopped, st.summary()  # nothing latched
         T = np.array([h[0] for h in hist])
         Q = np.array([h[1] for h in hist])
@@ -121,7 +138,9 @@ def test_end_to_end_tracking_and_velocity_clamp(name):
             near_gap = stalled(t, t, 4.0 / rc.rig.rate_hz) | stalled(t, T, 2.5 / 30.0)
             window = (t > t_after) & (t < T[-1])
             sel = window & ~near_gap
-            assert sel.sum() >= 0.6 * window.sum(), f"host stalled too often to judge tracking ({name})"
+            if sel.sum() < 0.6 * window.sum() or window.sum() < 0.5 * 3.0 * rc.rig.rate_hz:
+                raise HostStalled(f"host stalled too often to judge tracking ({name}: {sel.sum()} of "
+                                  f"{window.sum()} samples usable)")
             err = pos[sel] - np.interp(t[sel], T, Q[:, i])
             rms.append(math.degrees(math.sqrt(np.mean(err ** 2))))
         assert max(rms) < 3.0, dict(zip(rc.rig.joint_names, np.round(rms, 2)))

@@ -73,3 +73,30 @@ def test_demo_and_runtime_helper(capsys):
         cli.open_rig_from_args(bad)
     assert e.value.code == 2
     assert rig_dict("legs_can_mit")["rig"]["bus"] == "can_mit"
+
+
+def test_estop_key_on_a_terminal():
+    import os
+    import time
+
+    from physhmr.drivers.controller import RigController, estop_key_thread
+    rig = RigController.from_file(bundled_rig("upper_body_dynamixel"), fake=True)
+    master, slave = os.openpty()
+    stream = os.fdopen(slave, "r")
+    try:
+        assert rig.start().ok
+        assert estop_key_thread(rig, stream=open(os.devnull)) is None  # not a terminal: no key watcher
+        t = estop_key_thread(rig, stream=stream)
+        assert t is not None
+        os.write(master, b"hello\n")  # other input is ignored
+        time.sleep(0.1)
+        assert not rig.status().estopped
+        os.write(master, b"e\n")
+        t.join(2.0)
+        st = rig.status()
+        assert st.estopped and st.state == "estop" and "e-stop (key)" in st.reason
+        assert not any(s.torque for s in rig.fake.servos.values())
+    finally:
+        rig.close()
+        stream.close()
+        os.close(master)
