@@ -221,8 +221,13 @@ def add_rig_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the rig against protocol-level fake motors in-process")
 
 
-def open_rig_from_args(args) -> RigController | None:
-    """Build and start the rig named by ``--rig`` (None without it).  Bad rig files exit with 2."""
+def open_rig_from_args(args, *, start: bool = False) -> RigController | None:
+    """The rig named by ``--rig`` (None without it), connected, torque still off.
+
+    Call ``rig.start()`` when the loop is about to send frames (the command watchdog starts
+    then), or pass ``start=True``.  Bad rig files exit with 2; bus problems are printed and left
+    in ``rig.status()`` (the run goes on without moving the rig).  E-stop on SIGUSR1.
+    """
     if getattr(args, "rig", None) is None:
         return None
     try:
@@ -231,10 +236,9 @@ def open_rig_from_args(args) -> RigController | None:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
     install_estop_signal(rig)
-    st = rig.start()
-    if not st.ok:
-        for f in st.faults:
-            print(f"rig fault {f.kind.value}: {f.message}", file=sys.stderr)
+    st = rig.start() if start else rig.connect()
+    for f in st.faults:
+        print(f"rig fault {f.kind.value}: {f.message}", file=sys.stderr)
     return rig
 
 

@@ -126,6 +126,24 @@ class RigController:
         return cls(rig)
 
     # --- lifecycle ----------------------------------------------------------------------------
+    def connect(self) -> RigStatus:
+        """Open the bus and find every motor, torque still off (``start()`` does this too)."""
+        try:
+            with self._bus_lock:
+                if not self._connected:
+                    self.driver.connect()
+                    self._connected = True
+        except DriverError as e:
+            self.bus_lost = e.bus_lost
+            self.safety.fault(FaultKind.BUS_LOST if e.bus_lost else FaultKind.DRIVER_ERROR, f"connect failed: {e}",
+                              time.monotonic(), e.motors, latch=False)
+            self.safety.reason = f"connect failed: {e}"
+        return self.status()
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
     def start(self, timeout_s: float = 2.0) -> RigStatus:
         """Connect (once), enable, wait for fresh feedback from every motor, ramp in.
 

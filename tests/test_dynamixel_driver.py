@@ -105,12 +105,14 @@ def test_faults_are_per_servo(rig):
         _cycle(drv)
         # silence: only that servo goes stale
         fake.inject(3, "silence")
+        _cycle(drv, 1)  # a reply already on its way still arrives
         t = time.monotonic()
         fb = _cycle(drv)
         assert fb.stamp[2] < t and (fb.stamp[[0, 1, 3, 4, 5, 6, 7, 8, 9]] > t).all()
         fake.clear(3)
         # corrupted replies: counted, that servo stale
         fake.inject(4, "crc")
+        _cycle(drv, 1)
         t = time.monotonic()
         n0 = drv.stats["rx_corrupt"]
         fb = _cycle(drv)

@@ -65,7 +65,12 @@ def test_demo_and_runtime_helper(capsys):
     args = parser.parse_args(["--rig", str(bundled_rig("upper_body_dynamixel")), "--fake-hardware"])
     rig = cli.open_rig_from_args(args)
     try:
-        assert rig.status().ok
+        assert rig.connected and rig.status().state == "idle"  # connected, torque off until start()
+        assert not any(s.torque for s in rig.fake.servos.values())
+        from physhmr.drivers.synthetic import SyntheticMotion
+        rig.update(SyntheticMotion().frame(0.0))
+        assert rig.start().ok
+        assert all(s.torque for s in rig.fake.servos.values())
     finally:
         rig.close()
     bad = parser.parse_args(["--rig", "/nonexistent/rig.toml"])
