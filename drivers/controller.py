@@ -153,6 +153,9 @@ class RigController:
         if self.safety.estopped:
             log.error("%s: start refused: e-stop latched", self.rig.name)
             return self.status()
+        if self._thread is not None and self._thread.is_alive() and \
+                self.safety.state in (State.RAMP, State.ACTIVE, State.HOLD):
+            return self.status()  # already running: re-enabling would drop torque for a moment
         self._stop_thread()
         try:
             with self._bus_lock:

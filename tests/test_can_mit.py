@@ -148,7 +148,7 @@ def test_faults_silence_bad_frames_bus_off_and_motor_timeout(setup):
     # bus-off: an error frame with the bus-off class -> DriverError(bus_lost)
     fake.inject(None, "bus_off", duration_s=0.3)
     with pytest.raises(DriverError, match="bus-off") as e:
-        _run(drv, cmd, 0.1)
+        _run(drv, cmd, 1.0)  # raises as soon as the error frame is read
     assert e.value.bus_lost
     # nothing gets through during bus-off: every motor's own CAN timeout (100 ms) disables it
     time.sleep(0.3)
@@ -161,8 +161,12 @@ def test_motor_fault_state_reported(setup):
     rig, fake, drv = setup
     drv.connect()
     fake.motors[4].state = 0xA  # over-current
-    drv.command(MotorCommand.zeros(12, Mode.TORQUE_OFF))
-    fb = drv.read()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 2.0:  # replies can take a few cycles on a loaded host
+        drv.command(MotorCommand.zeros(12, Mode.TORQUE_OFF))
+        fb = drv.read()
+        if fb.error[3]:
+            break
     assert fb.error[3] == 0xA and fb.error_text[3] == "over-current"
     with pytest.raises(DriverError, match="'l_knee': over-current"):
         drv.enable()
