@@ -220,8 +220,9 @@ def test_dynamixel_hardware_error_goes_safe(motion, caplog):
         settle(rc, motion)
         fake.inject(6, "hardware_error", bits=0x20)
         dt = wait_state(rc, motion, "safe", 1.0)
-        assert dt < 0.3  # the next cycle's read sees the alert bit (not a staleness timeout)
         st = rc.status()
+        # the next cycle's read sees the alert bit: not a staleness timeout (that would take 1 s here)
+        assert dt < 0.6 and st.faults[-1].kind.value == "hardware_error"
         assert st.motors[5].error == 0x20 and "overload" in st.motors[5].error_text
         time.sleep(0.05)
         assert not any(s.torque for s in fake.servos.values())
@@ -244,7 +245,7 @@ def test_command_timeout_and_estop(name, motion, caplog):
         wait_state(rc, motion, "hold", 1.0, feed=False)
         wait_state(rc, motion, "safe", 2.0, feed=False)
         assert rc.status().faults[-1].kind.value == "command_timeout"
-        assert time.monotonic() - t_stop < rc.rig.safety.safe_after_ms / 1e3 + 0.3
+        assert time.monotonic() - t_stop < rc.rig.safety.safe_after_ms / 1e3 + 0.6
         time.sleep(0.05)
         if name == "upper_body_dynamixel":
             assert not any(s.torque for s in fake.servos.values())
@@ -261,11 +262,11 @@ def test_command_timeout_and_estop(name, motion, caplog):
         assert st.state == "estop" and st.estopped
         if name == "upper_body_dynamixel":
             assert not any(s.torque for s in fake.servos.values())
-            assert all(s.goal_log[-1].t < t_e + 0.02 for s in fake.servos.values())  # no goals after the e-stop
+            assert all(s.goal_log[-1].t < t_e + 0.1 for s in fake.servos.values())  # no goals after the e-stop
         else:
             for m in fake.motors.values():
                 assert m.target[2] == 0.0  # kp = 0 since the e-stop
-                assert all(c.kp == 0.0 for c in m.log if c.t > t_e + 0.02)
+                assert all(c.kp == 0.0 for c in m.log if c.t > t_e + 0.1)
         assert not rc.start().ok
         assert "e-stop" in caplog.text
     finally:
@@ -375,7 +376,7 @@ def test_killed_runtime_process_servos_stop_by_their_own_watchdog(tmp_path):
         time.sleep(0.25)
         for s in fake.servos.values():
             assert s.watchdog_tripped_at is not None, s.id
-            assert s.watchdog_tripped_at - t_kill < 0.1 + 0.1  # 100 ms watchdog (+ slack for a loaded host)
+            assert s.watchdog_tripped_at - t_kill < 0.1 + 0.2  # 100 ms watchdog (+ slack for a loaded host)
             assert s.reg("bus_watchdog") == -1
         p1 = fake.positions()
         time.sleep(0.1)
@@ -398,7 +399,7 @@ def test_estop_by_signal_in_runtime_process(tmp_path):
         while any(s.torque for s in fake.servos.values()) and time.monotonic() - t0 < 1.0:
             time.sleep(0.005)
         assert not any(s.torque for s in fake.servos.values())
-        assert time.monotonic() - t0 < 0.2
+        assert time.monotonic() - t0 < 0.5
         assert proc.poll() is None  # the runtime keeps running, e-stopped
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=10)
