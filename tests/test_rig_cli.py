@@ -100,6 +100,9 @@ def test_estop_key_on_a_terminal():
         t.join(2.0)
         st = rig.status()
         assert st.estopped and st.state == "estop" and "e-stop (key)" in st.reason
+        t0 = time.monotonic()  # the torque-off packet is on its way to the fake servos
+        while any(s.torque for s in rig.fake.servos.values()) and time.monotonic() - t0 < 0.5:
+            time.sleep(0.005)
         assert not any(s.torque for s in rig.fake.servos.values())
     finally:
         rig.close()
