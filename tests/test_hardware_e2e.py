@@ -161,6 +161,16 @@ def _tracking_run(name):
         assert not any(s.torque for s in fake.servos.values())
 
 
+def eventually(cond, timeout=1.0):
+    """True once cond() holds (commands reach the fakes asynchronously); polls every 5 ms."""
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            return False
+        time.sleep(0.005)
+    return True
+
+
 def settle(rc, motion, seconds=RAMP_S + 0.3):
     rc.update(motion.frame(0.0))
     assert rc.start().ok
@@ -199,14 +209,13 @@ def test_dynamixel_comm_faults_hold_then_safe(fault, motion, caplog):
         wait_state(rc, motion, "safe", 2.0)
         st = rc.status()
         assert any(f.kind.value == "stale_feedback" and "l_elbow" in f.motors for f in st.faults)
-        time.sleep(0.1)
         # safe state: torque off on every servo that can still hear; the faulty one stopped by itself
         # (silent servo: bus watchdog; crc/slow servos still receive and obey torque off)
         for sid, s in fake.servos.items():
             if sid == 4 and fault == "silence":
-                assert s.watchdog_tripped_at is not None
+                assert eventually(lambda: s.watchdog_tripped_at is not None)
             else:
-                assert not s.torque, sid
+                assert eventually(lambda: not s.torque), sid
         rc.update(motion.frame(5.0))  # the run continues: updates are accepted, nothing raises
         assert "stale_feedback" in caplog.text and "l_elbow" in caplog.text and "-> safe" in caplog.text
     finally:
@@ -224,8 +233,7 @@ def test_dynamixel_hardware_error_goes_safe(motion, caplog):
         # the next cycle's read sees the alert bit: not a staleness timeout (that would take 1 s here)
         assert dt < 0.6 and st.faults[-1].kind.value == "hardware_error"
         assert st.motors[5].error == 0x20 and "overload" in st.motors[5].error_text
-        time.sleep(0.05)
-        assert not any(s.torque for s in fake.servos.values())
+        assert eventually(lambda: not any(s.torque for s in fake.servos.values()))
         assert "hardware_error" in caplog.text and "r_shoulder_roll" in caplog.text
         # restarting is refused by the driver while the servo reports the error, still without raising
         st = rc.start()
@@ -246,12 +254,11 @@ def test_command_timeout_and_estop(name, motion, caplog):
         wait_state(rc, motion, "safe", 2.0, feed=False)
         assert rc.status().faults[-1].kind.value == "command_timeout"
         assert time.monotonic() - t_stop < rc.rig.safety.safe_after_ms / 1e3 + 0.6
-        time.sleep(0.05)
         if name == "upper_body_dynamixel":
-            assert not any(s.torque for s in fake.servos.values())
+            assert eventually(lambda: not any(s.torque for s in fake.servos.values()))
         else:  # legs: kp = 0 damping, motors still enabled (not free-falling)
-            for m in fake.motors.values():
-                assert m.state == 1 and m.target[2] == 0.0 and m.target[3] > 0.5
+            assert eventually(lambda: all(m.state == 1 and m.target[2] == 0.0 and m.target[3] > 0.5
+                                          for m in fake.motors.values()))
         # e-stop wins over a restart and fresh frames
         assert rc.start().ok
         drive(rc, motion, 0.3)
@@ -291,11 +298,10 @@ def test_can_faults(fault, motion, caplog):
             assert rc.status().motors[8].stale
             wait_state(rc, motion, "safe", 2.0)
             assert any("r_hip_pitch" in f.motors for f in rc.status().faults)
-            time.sleep(0.15)
-            assert fake.motors[9].state == 0xD  # the silent motor disabled itself (CAN timeout)
-            for mid, m in fake.motors.items():
-                if mid != 9:
-                    assert m.state == 1 and m.target[2] == 0.0  # damping
+            fake.positions()
+            assert eventually(lambda: fake.motors[9].state == 0xD)  # the silent motor disabled itself
+            assert eventually(lambda: all(m.state == 1 and m.target[2] == 0.0  # the others: damping
+                                          for mid, m in fake.motors.items() if mid != 9))
         else:
             fake.inject(None, "bus_off", duration_s=0.4)
             wait_state(rc, motion, "safe", 1.0)
