@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import os
 import signal
 import threading
 import time
@@ -288,7 +289,19 @@ class RigController:
         fb = self.driver.read()
         self._fb = fb.copy()
 
+    def _realtime(self) -> None:
+        prio = self.rig.realtime_priority
+        if prio <= 0 or not hasattr(os, "sched_setscheduler"):
+            return
+        try:
+            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(prio))
+            log.info("%s: control thread runs SCHED_FIFO priority %d", self.rig.name, prio)
+        except OSError as e:
+            log.warning("%s: realtime_priority %d refused (%s): needs CAP_SYS_NICE or an rtprio limit; "
+                        "running with normal scheduling", self.rig.name, prio, e)
+
     def _loop(self) -> None:
+        self._realtime()
         next_t = time.monotonic()
         last_end = next_t
         while not self._stop.is_set():

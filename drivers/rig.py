@@ -10,7 +10,8 @@ drivers convert that to ticks (Dynamixel) or to the MIT position range (CAN moto
 Schema (see ``drivers/rigs/*.toml`` for full examples)::
 
     [rig]      name, bus = "dynamixel" | "can_mit", port (serial path or CAN channel),
-               baud (bps / CAN bitrate), rate_hz (driver loop), interface (CAN only)
+               baud (bps / CAN bitrate), rate_hz (driver loop), interface (CAN only),
+               realtime_priority (0 = normal scheduling, 1..99 = SCHED_FIFO for the control thread)
     [safety]   ramp_s, hold_after_ms, safe_after_ms, stale_after_ms, motor_watchdog_ms,
                safe_mode = "torque_off" | "damping", damping_kd
     [dynamixel] return_delay_us, latency_timer_ms, read_timeout_ms        (Dynamixel only)
@@ -154,6 +155,7 @@ class RigConfig:
     mit_models: dict[str, MitModel]
     limbs: dict[str, LimbConfig]
     joints: tuple[JointConfig, ...]
+    realtime_priority: int = 0  # > 0: the control thread asks for SCHED_FIFO at this priority
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -319,7 +321,7 @@ def parse_rig(raw: dict, path: str = "<rig>") -> RigConfig:
     rig = raw.get("rig")
     if not isinstance(rig, dict):
         raise RigConfigError(f"{path}: [rig] table is missing")
-    c.unknown(rig, {"name", "bus", "port", "baud", "rate_hz", "interface"}, "rig")
+    c.unknown(rig, {"name", "bus", "port", "baud", "rate_hz", "interface", "realtime_priority"}, "rig")
     name = c.get(rig, "name", "rig", str)
     bus = c.get(rig, "bus", "rig", str)
     if bus not in BUS_TYPES:
@@ -329,6 +331,9 @@ def parse_rig(raw: dict, path: str = "<rig>") -> RigConfig:
     rate_hz = c.get(rig, "rate_hz", "rig", float, 100.0 if bus == "dynamixel" else 200.0, positive=True)
     if rate_hz < 30.0 or rate_hz > 1000.0:
         raise c.err("rig.rate_hz", rate_hz, "must be in [30, 1000] Hz (the runtime sends 30 Hz targets)")
+    rt_prio = c.get(rig, "realtime_priority", "rig", int, 0, nonneg=True)
+    if rt_prio > 99:
+        raise c.err("rig.realtime_priority", rt_prio, "SCHED_FIFO priorities are 1..99 (0 = normal scheduling)")
     interface = ""
     if bus == "dynamixel":
         if baud not in dxt.BAUD_INDEX:
@@ -498,7 +503,8 @@ def parse_rig(raw: dict, path: str = "<rig>") -> RigConfig:
             if j.master_id in ids or sum(k.master_id == j.master_id for k in joints) > 1:
                 raise c.err(f"joint '{j.name}'.master_id", j.master_id, "collides with another motor or master id")
 
-    cfg = RigConfig(path, name, bus, port, baud, rate_hz, interface, safety, dxl, mit_models, limbs, tuple(joints))
+    cfg = RigConfig(path, name, bus, port, baud, rate_hz, interface, safety, dxl, mit_models, limbs, tuple(joints),
+                    rt_prio)
     if bus == "can_mit":
         load = cfg.can_bus_load()
         if load > MAX_CAN_BUS_LOAD:

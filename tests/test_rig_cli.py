@@ -108,3 +108,32 @@ def test_estop_key_on_a_terminal():
         rig.close()
         stream.close()
         os.close(master)
+
+
+def test_control_thread_realtime_priority(caplog):
+    import logging
+    import os
+    import time
+
+    from physhmr.drivers import controller as ctl
+    from physhmr.drivers.controller import RigController
+    from physhmr.drivers.synthetic import SyntheticMotion
+    from physhmr.drivers.testing import rig_variant
+    caplog.set_level(logging.INFO, logger="physhmr.drivers")
+    rig, fake = ctl.start_fakes(rig_variant("legs_can_mit", rig={"realtime_priority": 10}))
+    rc = RigController(rig, fake=fake)
+    try:
+        rc.update(SyntheticMotion().frame(0.0))
+        assert rc.start().ok
+        tid = rc._thread.native_id
+        for _ in range(100):
+            if "SCHED_FIFO" in caplog.text or "refused" in caplog.text:
+                break
+            time.sleep(0.01)
+        if "refused" in caplog.text:  # no CAP_SYS_NICE here: it says so and runs normally
+            assert os.sched_getscheduler(tid) == os.SCHED_OTHER and rc.status().ok
+        else:
+            assert os.sched_getscheduler(tid) == os.SCHED_FIFO
+            assert os.sched_getparam(tid).sched_priority == 10
+    finally:
+        rc.close()

@@ -175,3 +175,12 @@ def test_joint_motor_conversion_roundtrip():
     assert j.to_motor(0.0) == pytest.approx(math.radians(30))
     assert j.to_motor(math.radians(10)) == pytest.approx(math.radians(30 - 20))
     assert j.from_motor(j.to_motor(0.37)) == pytest.approx(0.37)
+
+
+def test_realtime_priority_field():
+    raw = _dxl()
+    assert parse_rig(raw, "x.toml").realtime_priority == 0
+    raw["rig"]["realtime_priority"] = 50
+    assert parse_rig(raw, "x.toml").realtime_priority == 50
+    raw["rig"]["realtime_priority"] = 120
+    _bad(raw, r"rig\.realtime_priority = 120: SCHED_FIFO priorities are 1..99")
