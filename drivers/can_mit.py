@@ -215,6 +215,8 @@ class CanMitDriver(Driver):
                               tuple(j.name for i, j in enumerate(self.joints) if i not in replied))
 
     def enable(self) -> None:
+        # exit motor mode first: refreshes every motor's state and clears a CAN-timeout state (0xD)
+        self._broadcast(EXIT_MOTOR_MODE, 0.1)
         faulted = [f"'{self.joints[i].name}': {self.fb.error_text[i]}" for i in range(self.n) if self.fb.error[i]]
         if faulted:
             raise DriverError("motors report faults: " + "; ".join(faulted),

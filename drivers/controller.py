@@ -116,6 +116,7 @@ class RigController:
         self._cycles = 0
         self._lat = np.zeros(512)
         self._last_reconnect = 0.0
+        self._last_io = time.monotonic()
         self.last_target = np.zeros(len(rig.joints))
 
     @classmethod
@@ -303,16 +304,22 @@ class RigController:
     def _loop(self) -> None:
         self._realtime()
         next_t = time.monotonic()
-        last_end = next_t
+        self._last_io = next_t
         while not self._stop.is_set():
             t0 = time.monotonic()
-            if t0 - last_end > self.motor_watchdog_s and self.safety.state in (State.RAMP, State.ACTIVE, State.HOLD):
-                self.safety.fault(FaultKind.HOST_STALL,
-                                  f"control loop paused {1e3 * (t0 - last_end):.0f} ms, longer than the motors' own "
-                                  f"watchdog ({1e3 * self.motor_watchdog_s:.0f} ms): they stopped themselves", t0)
             try:
                 with self._bus_lock:
-                    self._cycle(t0)
+                    now = time.monotonic()
+                    gap = now - self._last_io
+                    if gap > self.motor_watchdog_s and self.safety.state in (State.RAMP, State.ACTIVE, State.HOLD):
+                        self.safety.fault(FaultKind.HOST_STALL,
+                                          f"no bus traffic for {1e3 * gap:.0f} ms, longer than the motors' own "
+                                          f"watchdog ({1e3 * self.motor_watchdog_s:.0f} ms): they stopped themselves",
+                                          now)
+                    try:
+                        self._cycle(now)
+                    finally:
+                        self._last_io = time.monotonic()
             except DriverError as e:
                 kind = FaultKind.BUS_LOST if e.bus_lost else FaultKind.DRIVER_ERROR
                 self.safety.fault(kind, str(e), time.monotonic(), e.motors)
@@ -327,7 +334,6 @@ class RigController:
             t1 = time.monotonic()
             self._lat[self._cycles % len(self._lat)] = t1 - t0
             self._cycles += 1
-            last_end = t1
             next_t += self.period
             if next_t < t1 - self.period:
                 next_t = t1

@@ -29,7 +29,7 @@ hardware error          a motor reports a fault (Dynamixel Hardware Error Status
                         fault state) -> safe at once                                   (safe)
 bus lost / driver       serial port gone, CAN bus-off, send failure -> safe (best      continues
 error                   effort; the motors' own watchdog stops them), reconnect tries  (safe)
-host stall              the control loop paused longer than the motors' own watchdog:  continues
+host stall              no bus traffic for longer than the motors' own watchdog:       continues
                         they stopped themselves -> safe                                (safe)
 non-finite target       the frame is dropped and counted (-> command timeout if it     continues
                         persists)

@@ -93,9 +93,11 @@ def test_driver_frames_on_the_bus(setup):
         while (msg := spy.recv(timeout=0.05)) is not None:
             seen.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
         for j in rig.joints:
-            assert seen[j.id][0] == EXIT_MOTOR_MODE and seen[j.id][1] == ENTER_MOTOR_MODE
+            # connect: exit (a disabled motor answers with its state); enable: exit again (clears a
+            # CAN-timeout state), enter motor mode
+            assert seen[j.id][:3] == [EXIT_MOTOR_MODE, EXIT_MOTOR_MODE, ENTER_MOTOR_MODE]
             # then a damping hold: kp = 0, kd = damping_kd, at the measured position
-            p, v, kp, kd, t = unpack_command(rig.mit_models[j.model], seen[j.id][2])
+            p, v, kp, kd, t = unpack_command(rig.mit_models[j.model], seen[j.id][3])
             assert kp == 0 and kd == pytest.approx(rig.safety.damping_kd, abs=5 / 4095) and t == pytest.approx(0, abs=0.03)
             assert seen[j.master_id]  # every motor answered on its feedback id
         assert all(m.state == 1 for m in fake.motors.values())

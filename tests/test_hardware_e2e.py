@@ -323,6 +323,40 @@ def test_can_faults(fault, motion, caplog):
         rc.close()
 
 
+@pytest.mark.parametrize("name", ["upper_body_dynamixel", "legs_can_mit"])
+def test_host_stall_and_non_finite_frames(name, motion, caplog):
+    caplog.set_level(logging.WARNING, logger="physhmr.drivers")
+    rc, fake = make(name)
+    try:
+        settle(rc, motion)
+        # NaN frames are dropped and counted; the rig goes on with the last good target
+        bad = motion.frame(1.0)
+        bad.hinges[10] = float("nan")
+        bad.body_pos[15, 0] = float("nan")
+        for _ in range(3):
+            assert rc.update(bad) is None
+            drive(rc, motion, 1 / 30)
+        st = rc.status()
+        assert st.dropped_frames == 3 and st.state == "active"
+        assert st.faults[-1].kind.value == "non_finite_target"
+        # the host stalls: nothing reaches the bus for longer than the motors' own watchdog
+        with rc._bus_lock:
+            time.sleep(rc.motor_watchdog_s + 0.15)
+        if name == "upper_body_dynamixel":
+            assert all(s.watchdog_tripped_at is not None for s in fake.servos.values())  # the servos stopped
+        else:
+            fake.positions()
+            assert all(m.state == 0xD for m in fake.motors.values())  # the motors disabled themselves
+        wait_state(rc, motion, "safe", 1.0)
+        assert any(f.kind.value == "host_stall" for f in rc.status().faults)
+        assert "host_stall" in caplog.text
+        assert rc.start().ok  # start() re-arms the motors' watchdogs
+        drive(rc, motion, RAMP_S + 0.3)
+        assert rc.status().state == "active"
+    finally:
+        rc.close()
+
+
 def test_dynamixel_port_lost(motion, caplog):
     caplog.set_level(logging.WARNING, logger="physhmr.drivers")
     rc, fake = make("upper_body_dynamixel")
