@@ -156,6 +156,10 @@ class FakeMitBus:
             except can.CanError:
                 return
             now = time.monotonic()
+            if msg is not None and msg.timestamp:
+                # act at the frame's send time (the virtual bus stamps it with the wall clock): a fake
+                # thread that the host scheduler held back must not see its queue as silence
+                now = min(now, max(self._last, now - (time.time() - msg.timestamp)))
             with self._lock:
                 self._advance(now)
                 if msg is None or msg.is_error_frame:

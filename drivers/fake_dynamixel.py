@@ -177,16 +177,18 @@ class FakeDynamixelBus:
                 except OSError:
                     chunk = b""
                 self._buf += chunk
-            with self._lock:
-                self._update(time.monotonic())
             while self._late and self._late[0][0] <= time.monotonic():
                 _, _, late = heapq.heappop(self._late)
                 self._write_out(late)
+            # packets first: if this thread was held back by the host scheduler, what queued up meanwhile
+            # is traffic, not silence; then the watchdogs
             while True:
                 pkt = self._next_packet()
                 if pkt is None:
                     break
                 self._handle(pkt)
+            with self._lock:
+                self._update(time.monotonic(), watchdog=True)
 
     def _next_packet(self) -> bytes | None:
         buf = self._buf
@@ -208,13 +210,13 @@ class FakeDynamixelBus:
         del buf[:total]
         return pkt
 
-    def _update(self, now: float) -> None:
+    def _update(self, now: float, watchdog: bool = False) -> None:
         dt = now - self._last_update
         if dt <= 0:
             return
         self._last_update = now
         for s in self.servos.values():
-            wd = s.reg("bus_watchdog")  # a silent (cut-off) servo hears nothing either: its watchdog runs on
+            wd = s.reg("bus_watchdog") if watchdog else 0  # a silent (cut-off) servo hears nothing either: its watchdog runs on
             if wd > 0 and s.watchdog_tripped_at is None and now - s.last_comm > wd * dxt.BUS_WATCHDOG_UNIT_MS / 1e3:
                 s.watchdog_tripped_at = now
                 s.set_reg("bus_watchdog", -1)
