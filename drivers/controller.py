@@ -273,6 +273,7 @@ class RigController:
         try:
             if self._connected:
                 self.driver.disable(self.safety.safe_mode)
+                self._last_io = time.monotonic()
         except Exception as e:  # noqa: BLE001 - the safe state is best effort by definition
             log.error("%s: could not send the safe state: %s", self.rig.name, e)
 
@@ -286,7 +287,16 @@ class RigController:
                     log.warning("%s: bus reconnected; rig stays in its safe state until start()", self.rig.name)
             return
         cmd = self.safety.step(now, self._fb)
+        t_send = time.monotonic()
+        gap = t_send - self._last_io
+        if gap > self.motor_watchdog_s and self.safety.state in (State.RAMP, State.ACTIVE, State.HOLD):
+            # wherever the loop was held up (scheduler, GIL, a blocking call), the motors heard nothing
+            self.safety.fault(FaultKind.HOST_STALL,
+                              f"no command for {1e3 * gap:.0f} ms, longer than the motors' own watchdog "
+                              f"({1e3 * self.motor_watchdog_s:.0f} ms): they stopped themselves", t_send)
+            cmd = self.safety.safe_command()
         self.driver.command(cmd)
+        self._last_io = time.monotonic()
         fb = self.driver.read()
         self._fb = fb.copy()
 
@@ -304,22 +314,12 @@ class RigController:
     def _loop(self) -> None:
         self._realtime()
         next_t = time.monotonic()
-        self._last_io = next_t
+        self._last_io = next_t  # the time of the last command on the bus
         while not self._stop.is_set():
             t0 = time.monotonic()
             try:
                 with self._bus_lock:
-                    now = time.monotonic()
-                    gap = now - self._last_io
-                    if gap > self.motor_watchdog_s and self.safety.state in (State.RAMP, State.ACTIVE, State.HOLD):
-                        self.safety.fault(FaultKind.HOST_STALL,
-                                          f"no bus traffic for {1e3 * gap:.0f} ms, longer than the motors' own "
-                                          f"watchdog ({1e3 * self.motor_watchdog_s:.0f} ms): they stopped themselves",
-                                          now)
-                    try:
-                        self._cycle(now)
-                    finally:
-                        self._last_io = time.monotonic()
+                    self._cycle(time.monotonic())
             except DriverError as e:
                 kind = FaultKind.BUS_LOST if e.bus_lost else FaultKind.DRIVER_ERROR
                 self.safety.fault(kind, str(e), time.monotonic(), e.motors)

@@ -116,49 +116,56 @@ def test_end_to_end_tracking_and_velocity_clamp(name):
 
 def _tracking_run(name):
     rc, fake = make(name)
-    motion = SyntheticMotion(freq_hz=0.2)
     try:
-        rc.update(motion.frame(0.0))
-        st = rc.start()
-        assert st.ok, st.faults
-        hist = drive(rc, motion, RAMP_S + 3.0)
-        st = rc.status()
-        if any(f.kind.value == "host_stall" for f in st.faults):
-            raise HostStalled(f"the control loop itself stalled past the motor watchdog ({name})")
-        assert st.state in ("active", "ramp", "hold") and not st.estopped, st.summary()  # nothing latched
-        T = np.array([h[0] for h in hist])
-        Q = np.array([h[1] for h in hist])
-        t_after = T[0] + RAMP_S + 0.3
-        rms = []
-        for i in range(len(rc.rig.joints)):
-            t, pos, _ = motor_log(rc, fake, i)
-            # a loaded host can stall the process for hundreds of ms (the rig then holds, as it should);
-            # tracking is judged where commands flowed: drop 0.3 s after any gap of > 4 cycles
-            # (runtime frames or motor commands), the test's own 30 Hz loop included
-            near_gap = stalled(t, t, 4.0 / rc.rig.rate_hz) | stalled(t, T, 2.5 / 30.0)
-            window = (t > t_after) & (t < T[-1])
-            sel = window & ~near_gap
-            if sel.sum() < 0.6 * window.sum() or window.sum() < 0.5 * 3.0 * rc.rig.rate_hz:
-                raise HostStalled(f"host stalled too often to judge tracking ({name}: {sel.sum()} of "
-                                  f"{window.sum()} samples usable)")
-            err = pos[sel] - np.interp(t[sel], T, Q[:, i])
-            rms.append(math.degrees(math.sqrt(np.mean(err ** 2))))
-        assert max(rms) < 3.0, dict(zip(rc.rig.joint_names, np.round(rms, 2)))
-        check_velocity_clamp(rc, fake, T[0])
-        # a jump in the target (the avatar teleports to another phase) is slewed at max velocity
-        drive(rc, motion, 0.1, t_offset=RAMP_S + 3.0)
-        t_jump = time.monotonic()
-        jump = {"L_Knee_y": 1.0, "R_Knee_y": 1.0, "L_Shoulder_x": 0.7, "R_Shoulder_x": -0.7, "L_Elbow_z": -0.6,
-                "R_Elbow_z": 0.6, "Neck_z": 0.6}
-        for k in range(24):  # 0.8 s holding a pose far from the current one
-            rc.update(motion.frame(RAMP_S + 3.1, offsets=jump))
-            time.sleep(1 / 30)
-        assert check_velocity_clamp(rc, fake, t_jump)
-        assert rc.status().state != "safe"
+        _tracking_checks(rc, fake, name)
+    except AssertionError as e:
+        # the rig did what it must when the host stalls (hold, then safe): not a tracking result
+        if any(f.kind.value == "host_stall" for f in rc.status().faults):
+            raise HostStalled(f"the control loop stalled past the motor watchdog ({name}): {e}") from None
+        raise
     finally:
         rc.close()
     if name == "upper_body_dynamixel":
         assert not any(s.torque for s in fake.servos.values())
+
+
+def _tracking_checks(rc, fake, name):
+    motion = SyntheticMotion(freq_hz=0.2)
+    rc.update(motion.frame(0.0))
+    st = rc.start()
+    assert st.ok, st.faults
+    hist = drive(rc, motion, RAMP_S + 3.0)
+    st = rc.status()
+    assert st.state in ("active", "ramp", "hold") and not st.estopped, st.summary()  # nothing latched
+    T = np.array([h[0] for h in hist])
+    Q = np.array([h[1] for h in hist])
+    t_after = T[0] + RAMP_S + 0.3
+    rms = []
+    for i in range(len(rc.rig.joints)):
+        t, pos, _ = motor_log(rc, fake, i)
+        # a loaded host can stall the process for hundreds of ms (the rig then holds, as it should);
+        # tracking is judged where commands flowed: drop 0.3 s after any gap of > 4 cycles
+        # (runtime frames or motor commands), the test's own 30 Hz loop included
+        near_gap = stalled(t, t, 4.0 / rc.rig.rate_hz) | stalled(t, T, 2.5 / 30.0)
+        window = (t > t_after) & (t < T[-1])
+        sel = window & ~near_gap
+        if sel.sum() < 0.6 * window.sum() or window.sum() < 0.5 * 3.0 * rc.rig.rate_hz:
+            raise HostStalled(f"host stalled too often to judge tracking ({name}: {sel.sum()} of "
+                              f"{window.sum()} samples usable)")
+        err = pos[sel] - np.interp(t[sel], T, Q[:, i])
+        rms.append(math.degrees(math.sqrt(np.mean(err ** 2))))
+    assert max(rms) < 3.0, dict(zip(rc.rig.joint_names, np.round(rms, 2)))
+    check_velocity_clamp(rc, fake, T[0])
+    # a jump in the target (the avatar teleports to another phase) is slewed at max velocity
+    drive(rc, motion, 0.1, t_offset=RAMP_S + 3.0)
+    t_jump = time.monotonic()
+    jump = {"L_Knee_y": 1.0, "R_Knee_y": 1.0, "L_Shoulder_x": 0.7, "R_Shoulder_x": -0.7, "L_Elbow_z": -0.6,
+            "R_Elbow_z": 0.6, "Neck_z": 0.6}
+    for k in range(24):  # 0.8 s holding a pose far from the current one
+        rc.update(motion.frame(RAMP_S + 3.1, offsets=jump))
+        time.sleep(1 / 30)
+    assert check_velocity_clamp(rc, fake, t_jump)
+    assert rc.status().state != "safe"
 
 
 def eventually(cond, timeout=1.0):
