@@ -207,7 +207,12 @@ def demo_rig(path: str, *, fake: bool, seconds: float, freq_hz: float = 0.3) -> 
             time.sleep(max(0.0, t0 + k / 30.0 - time.monotonic()))
             if k % 30 == 0:
                 _print(rig.status().summary())
-        return 0 if rig.status().ok else 1
+        st = rig.status()
+        if not st.ok:
+            _print(st.summary())
+            for f in st.faults:
+                _print(f"  fault {f.kind.value}: {f.message}")
+        return 0 if st.ok else 1
     finally:
         rig.close()
 

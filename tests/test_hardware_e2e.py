@@ -12,7 +12,6 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,7 +21,8 @@ from physhmr.drivers import dynamixel_tables as dxt
 from physhmr.drivers.controller import RigController
 from physhmr.drivers.fake_dynamixel import FakeDynamixelBus
 from physhmr.drivers.synthetic import SyntheticMotion
-from physhmr.drivers.testing import rig_dict, rig_variant
+from physhmr.drivers.rig import load_rig
+from physhmr.drivers.testing import rig_variant
 
 RAMP_S = 0.5
 # This machine's 2 cores are shared (load average ~4 while tests run): the bundled rigs' 100 ms
@@ -383,14 +383,17 @@ def test_dynamixel_port_lost(motion, caplog):
 
 
 def _runtime_script(tmp_path, port):
-    raw = rig_dict("upper_body_dynamixel")
-    lines = Path(os.path.dirname(__import__("physhmr.drivers.rig", fromlist=["x"]).__file__),
-                 "rigs", "upper_body_dynamixel.toml").read_text().splitlines()
-    text = "\n".join(f'port = "{port}"' if ln.startswith("port =") else
-                     ("ramp_s = 0.3" if ln.startswith("ramp_s") else ln) for ln in lines)
-    assert raw["rig"]["port"] != port
+    """The bundled upper-body rig pointed at the fake's pty, with this machine's TOLERANT budgets."""
+    from physhmr.drivers.rig import bundled_rig
+    swap = {"port": f'"{port}"', "ramp_s": "0.3", **{k: str(v) for k, v in TOLERANT.items()}}
+    lines = []
+    for ln in bundled_rig("upper_body_dynamixel").read_text().splitlines():
+        key = ln.split("=")[0].strip()
+        lines.append(f"{key} = {swap[key]}" if "=" in ln and key in swap else ln)
     p = tmp_path / "rig.toml"
-    p.write_text(text + "\n")
+    p.write_text("\n".join(lines) + "\n")
+    rig = load_rig(p)
+    assert rig.port == port and rig.safety.motor_watchdog_ms == TOLERANT["motor_watchdog_ms"]
     return p
 
 
@@ -416,14 +419,15 @@ def test_killed_runtime_process_servos_stop_by_their_own_watchdog(tmp_path):
     proc = _spawn(_runtime_script(tmp_path, fake.port))
     try:
         _wait_active(fake, proc)
-        assert all(s.torque and s.reg("bus_watchdog") == 5 for s in fake.servos.values())
+        wd = TOLERANT["motor_watchdog_ms"]
+        assert all(s.torque and s.reg("bus_watchdog") == wd // 20 for s in fake.servos.values())
         os.kill(proc.pid, signal.SIGKILL)  # no cleanup runs in the runtime
         t_kill = time.monotonic()
         proc.wait(5)
-        time.sleep(0.25)
+        assert eventually(lambda: all(s.watchdog_tripped_at is not None for s in fake.servos.values()),
+                          timeout=wd / 1e3 + 1.0)
         for s in fake.servos.values():
-            assert s.watchdog_tripped_at is not None, s.id
-            assert s.watchdog_tripped_at - t_kill < 0.1 + 0.2  # 100 ms watchdog (+ slack for a loaded host)
+            assert s.watchdog_tripped_at - t_kill < wd / 1e3 + 0.2  # the servo's own watchdog (+ slack)
             assert s.reg("bus_watchdog") == -1
         p1 = fake.positions()
         time.sleep(0.1)

@@ -58,7 +58,11 @@ def test_zero_needs_yes_and_zeroes(capsys):
 
 
 def test_demo_and_runtime_helper(capsys):
-    assert cli.main(["rig", "demo", str(bundled_rig("legs_can_mit")), "--fake-hardware", "--seconds", "0.5"]) == 0
+    code = cli.main(["rig", "demo", str(bundled_rig("legs_can_mit")), "--fake-hardware", "--seconds", "0.5"])
+    out = capsys.readouterr().out
+    # the bundled rig's 100 ms motor watchdog: on a loaded shared host a stall can end the demo in
+    # the safe state, which it then reports (exit 1); anything else must run clean
+    assert code == 0 or (code == 1 and "fault host_stall" in out), out
     parser = argparse.ArgumentParser()
     cli.add_rig_arguments(parser)
     assert cli.open_rig_from_args(parser.parse_args([])) is None
