@@ -191,6 +191,13 @@ def test_cli_import_export_and_info(tmp_path, capsys):
     assert main(["motion", "render", str(out), "--clip", "nope", "--out", str(tmp_path / "x.mp4")]) == 2
     assert "no clip named 'nope'" in capsys.readouterr().err
     assert main(["motion", "import", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    # units / up overrides of the map's [source] (a Z-up file in metres)
+    z = tmp_path / "z.bvh"
+    write_bvh(z, clip_to_bvh(random_motion(seed=1, duration=0.2), up="z", units="m"))
+    out_z = tmp_path / "z.npz"
+    assert main(["motion", "import", str(z), "--map", "identity", "--up", "z", "--units", "m", "--no-refine",
+                 "--quiet", "--out", str(out_z)]) == 0
+    assert np.abs(MotionLibrary.load(out_z)["z"].hinges - random_motion(seed=1, duration=0.2).hinges).max() < 1e-4
 
 
 def _gl_backend() -> str | None:
@@ -226,3 +233,9 @@ def test_cli_render_writes_an_mp4(tmp_path):
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 16
     ok, frame = cap.read()
     assert ok and frame.shape == (120, 160, 3) and frame.std() > 5  # not a blank image
+    sheet = tmp_path / "walk.png"
+    r = subprocess.run([sys.executable, "-m", "physhmr.runtime.cli", "motion", "render", str(clip), "--out", str(sheet),
+                        "--width", "80", "--height", "100", "--sheet", "3"], env=dict(os.environ, MUJOCO_GL=gl),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert cv2.imread(str(sheet)).shape == (100, 240, 3)
