@@ -44,7 +44,8 @@ def _joint_table(rig: RigConfig) -> None:
                f" {math.degrees(j.max_velocity):>6.0f}")
 
 
-def check_rig(rig: RigConfig, *, fake: bool = False, fix: bool = False, fake_kwargs: dict | None = None) -> int:
+def check_rig(rig: RigConfig, *, fake: bool = False, fix: bool = False, reboot: bool = False,
+              fake_kwargs: dict | None = None) -> int:
     """Validate timing and settings, talk to every motor; prints a report, returns an exit code."""
     from . import dynamixel_tables as dxt
     problems: list[str] = []
@@ -104,10 +105,13 @@ def check_rig(rig: RigConfig, *, fake: bool = False, fix: bool = False, fake_kwa
                             flag[-1] += " (fixed)"
                     if s["hardware_error_status"]:
                         flag.append(f"hardware error: {dxt.hw_error_text(s['hardware_error_status'])} -> fix the cause, "
-                                    "then power-cycle or reboot the servo")
+                                    "then power-cycle or reboot the servo (--reboot)")
+                        if reboot:
+                            drv.reboot(j.id)
+                            flag[-1] += " (rebooted)"
                     _print(f"  id {j.id:>3} {j.name:<18} ok model, baud {baud}, return delay {rd} µs, op mode "
                            f"{s['operating_mode']}" + ("" if not flag else "  !! " + "; ".join(flag)))
-                    problems += [f"id {j.id} ('{j.name}'): {f}" for f in flag if not f.endswith("(fixed)")]
+                    problems += [f"id {j.id} ('{j.name}'): {f}" for f in flag if not f.endswith(("(fixed)", "(rebooted)"))]
                 drv.close()
         else:
             load = rig.can_bus_load()
@@ -203,7 +207,12 @@ def demo_rig(path: str, *, fake: bool, seconds: float, freq_hz: float = 0.3) -> 
             time.sleep(max(0.0, t0 + k / 30.0 - time.monotonic()))
             if k % 30 == 0:
                 _print(rig.status().summary())
-        return 0 if rig.status().ok else 1
+        st = rig.status()
+        if not st.ok:
+            _print(st.summary())
+            for f in st.faults:
+                _print(f"  fault {f.kind.value}: {f.message}")
+        return 0 if st.ok else 1
     finally:
         rig.close()
 
@@ -217,8 +226,13 @@ def add_rig_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the rig against protocol-level fake motors in-process")
 
 
-def open_rig_from_args(args) -> RigController | None:
-    """Build and start the rig named by ``--rig`` (None without it).  Bad rig files exit with 2."""
+def open_rig_from_args(args, *, start: bool = False) -> RigController | None:
+    """The rig named by ``--rig`` (None without it), connected, torque still off.
+
+    Call ``rig.start()`` when the loop is about to send frames (the command watchdog starts
+    then), or pass ``start=True``.  Bad rig files exit with 2; bus problems are printed and left
+    in ``rig.status()`` (the run goes on without moving the rig).  E-stop on SIGUSR1.
+    """
     if getattr(args, "rig", None) is None:
         return None
     try:
@@ -227,10 +241,9 @@ def open_rig_from_args(args) -> RigController | None:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2)
     install_estop_signal(rig)
-    st = rig.start()
-    if not st.ok:
-        for f in st.faults:
-            print(f"rig fault {f.kind.value}: {f.message}", file=sys.stderr)
+    st = rig.start() if start else rig.connect()
+    for f in st.faults:
+        print(f"rig fault {f.kind.value}: {f.message}", file=sys.stderr)
     return rig
 
 
@@ -243,6 +256,7 @@ def register(subparsers) -> None:
     c.add_argument("rig")
     c.add_argument("--fake-hardware", action="store_true")
     c.add_argument("--fix", action="store_true", help="write Return Delay Time 0 where it is not")
+    c.add_argument("--reboot", action="store_true", help="reboot servos that report a hardware error")
     c.set_defaults(func=_cmd_check)
     z = sub.add_parser("zero", help="make the current pose the rig's zero")
     z.add_argument("rig")
@@ -266,7 +280,7 @@ def _load(path: str) -> RigConfig:
 
 
 def _cmd_check(args) -> int:
-    return check_rig(_load(args.rig), fake=args.fake_hardware, fix=args.fix)
+    return check_rig(_load(args.rig), fake=args.fake_hardware, fix=args.fix, reboot=args.reboot)
 
 
 def _cmd_zero(args) -> int:
