@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+import os
 import signal
 import threading
 import time
@@ -27,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .base import Driver, DriverError, Feedback, Mode
+from .base import Driver, DriverError, Feedback
 from .retarget import HumanoidFrame, Retargeter
 from .rig import RigConfig, load_rig
 from .safety import FaultKind, FaultRecord, SafetyLayer, State
@@ -111,11 +112,11 @@ class RigController:
         self._stop = threading.Event()
         self._fb = Feedback.empty(len(rig.joints))
         self._connected = False
-        self._enabled = False
         self.bus_lost = False
         self._cycles = 0
         self._lat = np.zeros(512)
         self._last_reconnect = 0.0
+        self._last_io = time.monotonic()
         self.last_target = np.zeros(len(rig.joints))
 
     @classmethod
@@ -127,6 +128,24 @@ class RigController:
         return cls(rig)
 
     # --- lifecycle ----------------------------------------------------------------------------
+    def connect(self) -> RigStatus:
+        """Open the bus and find every motor, torque still off (``start()`` does this too)."""
+        try:
+            with self._bus_lock:
+                if not self._connected:
+                    self.driver.connect()
+                    self._connected = True
+        except DriverError as e:
+            self.bus_lost = e.bus_lost
+            self.safety.fault(FaultKind.BUS_LOST if e.bus_lost else FaultKind.DRIVER_ERROR, f"connect failed: {e}",
+                              time.monotonic(), e.motors, latch=False)
+            self.safety.reason = f"connect failed: {e}"
+        return self.status()
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
     def start(self, timeout_s: float = 2.0) -> RigStatus:
         """Connect (once), enable, wait for fresh feedback from every motor, ramp in.
 
@@ -136,6 +155,9 @@ class RigController:
         if self.safety.estopped:
             log.error("%s: start refused: e-stop latched", self.rig.name)
             return self.status()
+        if self._thread is not None and self._thread.is_alive() and \
+                self.safety.state in (State.RAMP, State.ACTIVE, State.HOLD):
+            return self.status()  # already running: re-enabling would drop torque for a moment
         self._stop_thread()
         try:
             with self._bus_lock:
@@ -143,7 +165,6 @@ class RigController:
                     self.driver.connect()
                     self._connected = True
                 self.driver.enable()
-                self._enabled = True
                 deadline = time.monotonic() + timeout_s
                 while True:
                     fb = self.driver.read()
@@ -214,7 +235,6 @@ class RigController:
             except Exception as e:  # noqa: BLE001 - close must never raise
                 log.error("%s: error while closing: %s", self.rig.name, e)
             self._connected = False
-            self._enabled = False
         if self.safety.state is not State.ESTOP:
             self.safety._enter(State.IDLE, "closed")
         if self.fake is not None:
@@ -253,6 +273,7 @@ class RigController:
         try:
             if self._connected:
                 self.driver.disable(self.safety.safe_mode)
+                self._last_io = time.monotonic()
         except Exception as e:  # noqa: BLE001 - the safe state is best effort by definition
             log.error("%s: could not send the safe state: %s", self.rig.name, e)
 
@@ -266,23 +287,39 @@ class RigController:
                     log.warning("%s: bus reconnected; rig stays in its safe state until start()", self.rig.name)
             return
         cmd = self.safety.step(now, self._fb)
+        t_send = time.monotonic()
+        gap = t_send - self._last_io
+        if gap > self.motor_watchdog_s and self.safety.state in (State.RAMP, State.ACTIVE, State.HOLD):
+            # wherever the loop was held up (scheduler, GIL, a blocking call), the motors heard nothing
+            self.safety.fault(FaultKind.HOST_STALL,
+                              f"no command for {1e3 * gap:.0f} ms, longer than the motors' own watchdog "
+                              f"({1e3 * self.motor_watchdog_s:.0f} ms): they stopped themselves", t_send)
+            cmd = self.safety.safe_command()
         self.driver.command(cmd)
+        self._last_io = time.monotonic()
         fb = self.driver.read()
         self._fb = fb.copy()
-        self._enabled = cmd.mode is Mode.POSITION or self._enabled
+
+    def _realtime(self) -> None:
+        prio = self.rig.realtime_priority
+        if prio <= 0 or not hasattr(os, "sched_setscheduler"):
+            return
+        try:
+            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(prio))
+            log.info("%s: control thread runs SCHED_FIFO priority %d", self.rig.name, prio)
+        except OSError as e:
+            log.warning("%s: realtime_priority %d refused (%s): needs CAP_SYS_NICE or an rtprio limit; "
+                        "running with normal scheduling", self.rig.name, prio, e)
 
     def _loop(self) -> None:
+        self._realtime()
         next_t = time.monotonic()
-        last_end = next_t
+        self._last_io = next_t  # the time of the last command on the bus
         while not self._stop.is_set():
             t0 = time.monotonic()
-            if t0 - last_end > self.motor_watchdog_s and self.safety.state in (State.RAMP, State.ACTIVE, State.HOLD):
-                self.safety.fault(FaultKind.HOST_STALL,
-                                  f"control loop paused {1e3 * (t0 - last_end):.0f} ms, longer than the motors' own "
-                                  f"watchdog ({1e3 * self.motor_watchdog_s:.0f} ms): they stopped themselves", t0)
             try:
                 with self._bus_lock:
-                    self._cycle(t0)
+                    self._cycle(time.monotonic())
             except DriverError as e:
                 kind = FaultKind.BUS_LOST if e.bus_lost else FaultKind.DRIVER_ERROR
                 self.safety.fault(kind, str(e), time.monotonic(), e.motors)
@@ -297,7 +334,6 @@ class RigController:
             t1 = time.monotonic()
             self._lat[self._cycles % len(self._lat)] = t1 - t0
             self._cycles += 1
-            last_end = t1
             next_t += self.period
             if next_t < t1 - self.period:
                 next_t = t1

@@ -11,7 +11,8 @@ on, the transfer time of every packet at the configured baud, and the Return Del
 Injectable faults per servo (:meth:`FakeDynamixelBus.inject`):
 ``"silence"`` (the servo is gone: no replies, no actions), ``"crc"`` (its replies carry a bad
 CRC), ``"hardware_error"`` (Hardware Error Status set, torque off, alert bit in every status),
-``"slow"`` (replies delayed by ``delay_ms``).
+``"slow"`` (its replies leave ``delay_ms`` late while the bus goes on: a late status packet carries
+an old Realtime Tick, which is how the driver tells it from a fresh one).
 
 Every accepted goal write is logged with the fake's monotonic time and the servo's position
 then (``goal_log``), so tests can check velocity clamps and tracking from the servo's side.
@@ -19,6 +20,7 @@ then (``goal_log``), so tests can check velocity clamps and tracking from the se
 
 from __future__ import annotations
 
+import heapq
 import math
 import os
 import select
@@ -70,7 +72,9 @@ class FakeDynamixelBus:
     """A bus of fake X-series servos behind a pty; ``port`` is the path a driver opens."""
 
     def __init__(self, servos: dict[int, str], *, baud: int = 1_000_000, return_delay: int = 0,
-                 tau_s: float = 0.015, initial_ticks: dict[int, float] | None = None, tick_s: float = 0.005):
+                 tau_s: float = 0.015, initial_ticks: dict[int, float] | None = None, tick_s: float = 0.005,
+                 servo_baud: dict[int, int] | None = None):
+        """``servo_baud``: servos set to another baud than the bus (e.g. factory 57600) hear only noise."""
         self.baud = baud
         self.tick_s = tick_s
         self._lock = threading.RLock()
@@ -82,7 +86,7 @@ class FakeDynamixelBus:
             s.set_reg("model_number", model.number)
             s.set_reg("firmware_version", 48)
             s.set_reg("id", sid)
-            s.set_reg("baud_rate", dxt.BAUD_INDEX[baud])
+            s.set_reg("baud_rate", dxt.BAUD_INDEX[(servo_baud or {}).get(sid, baud)])
             s.set_reg("return_delay_time", return_delay)
             s.set_reg("operating_mode", dxt.OP_MODE_POSITION)
             s.set_reg("velocity_limit", dxt.rad_s_to_velocity(model.max_velocity))
@@ -103,6 +107,10 @@ class FakeDynamixelBus:
         tty.setraw(self._master)
         self.port = os.ttyname(self._slave)
         self._buf = bytearray()
+        self._late: list[tuple[float, int, bytes]] = []  # (due, seq, packet) for slow servos
+        self._pending_s = 0.0
+        self._out = bytearray()
+        self._seq = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._last_update = time.monotonic()
@@ -156,8 +164,11 @@ class FakeDynamixelBus:
     # --- the servo loop ---------------------------------------------------------------------
     def _run(self) -> None:
         while not self._stop.is_set():
+            wait = self.tick_s
+            if self._late:
+                wait = max(0.0, min(wait, self._late[0][0] - time.monotonic()))
             try:
-                r, _, _ = select.select([self._master], [], [], self.tick_s)
+                r, _, _ = select.select([self._master], [], [], wait)
             except (OSError, ValueError):
                 return
             if r:
@@ -166,13 +177,18 @@ class FakeDynamixelBus:
                 except OSError:
                     chunk = b""
                 self._buf += chunk
-            with self._lock:
-                self._update(time.monotonic())
+            while self._late and self._late[0][0] <= time.monotonic():
+                _, _, late = heapq.heappop(self._late)
+                self._write_out(late)
+            # packets first: if this thread was held back by the host scheduler, what queued up meanwhile
+            # is traffic, not silence; then the watchdogs
             while True:
                 pkt = self._next_packet()
                 if pkt is None:
                     break
                 self._handle(pkt)
+            with self._lock:
+                self._update(time.monotonic(), watchdog=True)
 
     def _next_packet(self) -> bytes | None:
         buf = self._buf
@@ -194,18 +210,17 @@ class FakeDynamixelBus:
         del buf[:total]
         return pkt
 
-    def _update(self, now: float) -> None:
+    def _update(self, now: float, watchdog: bool = False) -> None:
         dt = now - self._last_update
         if dt <= 0:
             return
         self._last_update = now
         for s in self.servos.values():
-            if "silence" not in s.faults:
-                wd = s.reg("bus_watchdog")
-                if wd > 0 and s.watchdog_tripped_at is None and now - s.last_comm > wd * dxt.BUS_WATCHDOG_UNIT_MS / 1e3:
-                    s.watchdog_tripped_at = now
-                    s.set_reg("bus_watchdog", -1)
-                    s.set_reg("goal_position", int(round(s.position + s.reg("homing_offset"))))
+            wd = s.reg("bus_watchdog") if watchdog else 0  # a silent (cut-off) servo hears nothing either: its watchdog runs on
+            if wd > 0 and s.watchdog_tripped_at is None and now - s.last_comm > wd * dxt.BUS_WATCHDOG_UNIT_MS / 1e3:
+                s.watchdog_tripped_at = now
+                s.set_reg("bus_watchdog", -1)
+                s.set_reg("goal_position", int(round(s.position + s.reg("homing_offset"))))
             old = s.position
             homing = s.reg("homing_offset")
             if s.torque and s.reg("hardware_error_status") == 0 and s.watchdog_tripped_at is None:
@@ -220,30 +235,49 @@ class FakeDynamixelBus:
             err = s.reg("goal_position") - homing - s.position if s.torque else 0.0
             s.set_reg("present_current", int(max(-1000, min(1000, 2.0 * err))))
             s.set_reg("moving", int(abs(s.velocity) > 20))
+            s.set_reg("realtime_tick", int(now * 1000.0) % dxt.REALTIME_TICK_WRAP)
 
-    def _wire(self, n_bytes: int) -> None:
-        time.sleep(n_bytes * 10.0 / self.baud)
+    def _write_out(self, pkt: bytes) -> None:
+        try:
+            os.write(self._master, pkt)
+        except OSError:
+            return
+        self.stats["replies"] += 1
 
     def _reply(self, s: FakeServo, error: int, params: bytes = b"") -> None:
-        if s.faults.get("slow"):
-            time.sleep(s.faults["slow"].get("delay_ms", 50.0) / 1e3)
         if s.reg("hardware_error_status"):
             error |= dxt.ERR_ALERT
         pkt = bytearray(dxt.status_packet(s.id, error, params))
         if "crc" in s.faults:
             pkt[-1] ^= 0x5A
-        time.sleep(s.reg("return_delay_time") * dxt.RETURN_DELAY_UNIT_US * 1e-6)
-        self._wire(len(pkt))
-        try:
-            os.write(self._master, bytes(pkt))
-        except OSError:
+        if "slow" in s.faults:
+            self._seq += 1
+            heapq.heappush(self._late, (time.monotonic() + s.faults["slow"].get("delay_ms", 50.0) / 1e3, self._seq,
+                                        bytes(pkt)))
             return
-        self.stats["replies"] += 1
+        # the reply goes out after the return delay and its own wire time; these add up on the bus and
+        # are slept once per instruction (in _flush) to keep the fake's timing overhead small
+        self._pending_s += s.reg("return_delay_time") * dxt.RETURN_DELAY_UNIT_US * 1e-6 + len(pkt) * 10.0 / self.baud
+        self._out += pkt
+
+    def _flush(self) -> None:
+        if self._pending_s > 0:
+            time.sleep(self._pending_s)
+        self._pending_s = 0.0
+        if self._out:
+            self._write_out(bytes(self._out))
+            self._out.clear()
 
     def _handle(self, pkt: bytes) -> None:
         self.stats["packets"] += 1
         self.raw_in.append(pkt)
-        self._wire(len(pkt))  # the instruction's own time on the wire
+        self._pending_s = len(pkt) * 10.0 / self.baud  # the instruction's own time on the wire
+        try:
+            self._handle_inner(pkt)
+        finally:
+            self._flush()
+
+    def _handle_inner(self, pkt: bytes) -> None:
         dxl_id = pkt[4]
         crc = pkt[-2] | (pkt[-1] << 8)
         payload = dxt.unstuff(pkt[7:-2])
@@ -309,7 +343,7 @@ class FakeDynamixelBus:
 
     def _alive(self, sid: int, now: float) -> FakeServo | None:
         s = self.servos.get(sid)
-        if s is None or "silence" in s.faults:
+        if s is None or "silence" in s.faults or s.reg("baud_rate") != dxt.BAUD_INDEX[self.baud]:
             return None
         s.last_comm = now
         return s
@@ -323,7 +357,7 @@ class FakeDynamixelBus:
         for r in regs:
             if r.eeprom and s.torque:
                 return dxt.ERR_ACCESS
-            if r.name in ("model_number", "firmware_version", "hardware_error_status") or r.address >= 122:
+            if r.name in ("model_number", "firmware_version", "hardware_error_status", "realtime_tick") or r.address >= 122:
                 return dxt.ERR_ACCESS  # read-only
         values = {r.name: dxt.from_le(data[r.address - addr:r.address - addr + r.size], r.signed) for r in regs}
         if "goal_position" in values:

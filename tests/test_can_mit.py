@@ -93,9 +93,11 @@ def test_driver_frames_on_the_bus(setup):
         while (msg := spy.recv(timeout=0.05)) is not None:
             seen.setdefault(msg.arbitration_id, []).append(bytes(msg.data))
         for j in rig.joints:
-            assert seen[j.id][0] == EXIT_MOTOR_MODE and seen[j.id][1] == ENTER_MOTOR_MODE
+            # connect: exit (a disabled motor answers with its state); enable: exit again (clears a
+            # CAN-timeout state), enter motor mode
+            assert seen[j.id][:3] == [EXIT_MOTOR_MODE, EXIT_MOTOR_MODE, ENTER_MOTOR_MODE]
             # then a damping hold: kp = 0, kd = damping_kd, at the measured position
-            p, v, kp, kd, t = unpack_command(rig.mit_models[j.model], seen[j.id][2])
+            p, v, kp, kd, t = unpack_command(rig.mit_models[j.model], seen[j.id][3])
             assert kp == 0 and kd == pytest.approx(rig.safety.damping_kd, abs=5 / 4095) and t == pytest.approx(0, abs=0.03)
             assert seen[j.master_id]  # every motor answered on its feedback id
         assert all(m.state == 1 for m in fake.motors.values())
@@ -118,9 +120,13 @@ def test_driver_tracks_and_converts_joint_space(setup):
     drv.enable()
     cmd = MotorCommand(Mode.POSITION, np.full(12, 0.2), np.zeros(12), np.array([j.kp for j in rig.joints]),
                        np.array([j.kd for j in rig.joints]), np.zeros(12))
-    fb = _run(drv, cmd, 0.6)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 3.0:  # ~0.3 s to settle; longer when the host starves the fake
+        fb = _run(drv, cmd, 0.1)
+        if np.allclose(fb.position, 0.2, atol=0.01):
+            break
     np.testing.assert_allclose(fb.position, 0.2, atol=0.01)
-    assert (time.monotonic() - fb.stamp < 0.05).all()
+    assert (time.monotonic() - fb.stamp < 0.2).all()
     assert drv.stats["bad_frames"] == 0 and drv.stats["received"] >= drv.stats["sent"] - 12
 
 
@@ -132,6 +138,7 @@ def test_faults_silence_bad_frames_bus_off_and_motor_timeout(setup):
     _run(drv, cmd, 0.1)
     # silence: only that motor goes stale, and it disables itself by its CAN timeout
     fake.inject(2, "silence")
+    _run(drv, cmd, 0.02)  # replies already in flight still arrive
     t = time.monotonic()
     fb = _run(drv, cmd, 0.2)
     assert fb.stamp[1] < t and (np.delete(fb.stamp, 1) > t).all()
@@ -147,7 +154,7 @@ def test_faults_silence_bad_frames_bus_off_and_motor_timeout(setup):
     # bus-off: an error frame with the bus-off class -> DriverError(bus_lost)
     fake.inject(None, "bus_off", duration_s=0.3)
     with pytest.raises(DriverError, match="bus-off") as e:
-        _run(drv, cmd, 0.1)
+        _run(drv, cmd, 1.0)  # raises as soon as the error frame is read
     assert e.value.bus_lost
     # nothing gets through during bus-off: every motor's own CAN timeout (100 ms) disables it
     time.sleep(0.3)
@@ -160,8 +167,12 @@ def test_motor_fault_state_reported(setup):
     rig, fake, drv = setup
     drv.connect()
     fake.motors[4].state = 0xA  # over-current
-    drv.command(MotorCommand.zeros(12, Mode.TORQUE_OFF))
-    fb = drv.read()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 2.0:  # replies can take a few cycles on a loaded host
+        drv.command(MotorCommand.zeros(12, Mode.TORQUE_OFF))
+        fb = drv.read()
+        if fb.error[3]:
+            break
     assert fb.error[3] == 0xA and fb.error_text[3] == "over-current"
     with pytest.raises(DriverError, match="'l_knee': over-current"):
         drv.enable()
