@@ -112,6 +112,9 @@ class PipelineConfig:
     """onnxruntime threads of each pose model."""
     policy_threads: int = 1
     """onnxruntime threads of the policy."""
+    kin_encoder: bool = True
+    """In kinematic/track mode, feed the causal encoder (policies/encoder, when present) to Kin: its pose
+    refined by IK beats IK alone on every position and foot metric (docs/encoder.md)."""
     no_person_ticks: int = 3
     """Ticks without a person before the standing-reference recovery starts."""
     blend_ticks: int = 10
@@ -406,6 +409,14 @@ class Pipeline:
                 self.encoder = CausalEncoder(path, cfg.policy_threads)
             except (FileNotFoundError, ValueError) as exc:
                 raise PipelineError(f"bundle {b.folder}: {exc}") from None
+        if mode in ("kinematic", "track") and self.encoder is None and cfg.kin_encoder:
+            from .stages import DEFAULT_ENCODER
+            if (DEFAULT_ENCODER / "manifest.json").is_file():
+                try:
+                    from physhmr.runtime.encoder import CausalEncoder
+                    self.encoder = CausalEncoder(DEFAULT_ENCODER, cfg.policy_threads)
+                except (ImportError, FileNotFoundError, ValueError) as exc:
+                    log.warning("encoder bundle %s not usable (%s): Kin runs on IK alone", DEFAULT_ENCODER, exc)
         self.mode = mode
 
     # ------------------------------------------------------------------------ producers

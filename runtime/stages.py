@@ -42,6 +42,7 @@ log = logging.getLogger("physhmr.runtime")
 POLICIES_DIR = Path(__file__).resolve().parent.parent / "policies"
 DEFAULT_STUDENT = POLICIES_DIR / "default"
 DEFAULT_TEACHER = POLICIES_DIR / "teacher"
+DEFAULT_ENCODER = DEFAULT_TEACHER.parent / "encoder"
 FF = sk.HINGE_KD / sk.HINGE_KP  # velocity feed-forward of the PD law in position-actuator form
 
 
