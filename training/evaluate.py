@@ -34,6 +34,8 @@ class ClipResult:
     acc: float
     vel: float
     max_err_mm: float
+    survived_s: float
+    """Time until the mean body error first exceeds 0.5 m (the whole clip when it never does)."""
 
 
 def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray], env_cfg: EnvConfig,
@@ -82,7 +84,8 @@ def evaluate(bank: ReferenceBank, policy, env_cfg: EnvConfig, clip_ids=None, fps
         results.append(ClipResult(
             name=bank.names[c], content=bank.contents[c], frames=len(gt),
             success=bool(err.max() <= 500.0), mpjpe_g=float(err.mean()), mpjpe=metrics.mpjpe(pred, gt),
-            acc=metrics.accel_error(pred, gt, fps), vel=metrics.vel_error(pred, gt), max_err_mm=float(err.max())))
+            acc=metrics.accel_error(pred, gt, fps), vel=metrics.vel_error(pred, gt), max_err_mm=float(err.max()),
+            survived_s=float((np.argmax(err > 500.0) if (err > 500.0).any() else len(err)) / fps)))
     return results
 
 
@@ -93,7 +96,9 @@ def summarize(results: list[ClipResult]) -> dict:
                 "MPJPE-G": float(np.mean([r.mpjpe_g for r in ok])) if ok else float("nan"),
                 "MPJPE": float(np.mean([r.mpjpe for r in ok])) if ok else float("nan"),
                 "ACC": float(np.mean([r.acc for r in ok])) if ok else float("nan"),
-                "VEL": float(np.mean([r.vel for r in ok])) if ok else float("nan")}
+                "VEL": float(np.mean([r.vel for r in ok])) if ok else float("nan"),
+                "survived_s": float(np.mean([r.survived_s for r in rs])) if rs else float("nan"),
+                "clip_s": float(np.mean([r.frames / 30.0 for r in rs])) if rs else float("nan")}
     by = defaultdict(list)
     for r in results:
         by[r.content or "?"].append(r)
@@ -110,12 +115,12 @@ def write_report(results: list[ClipResult], out_dir: str | Path, title: str) -> 
         for r in results:
             w.writerow(vars(r))
     (out / "summary.json").write_text(json.dumps(summ, indent=2))
-    lines = [f"### {title}", "", "| content | clips | SR | MPJPE-G (mm) | MPJPE (mm) | ACC (m/s²) | VEL (mm/frame) |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = [f"### {title}", "", "| content | clips | SR | MPJPE-G (mm) | MPJPE (mm) | ACC (m/s²) | VEL (mm/frame) | survived (s) of clip (s) |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
     rows = list(summ["by_content"].items()) + [("**all**", summ["all"])]
     for k, v in rows:
         lines.append(f"| {k} | {v['clips']} | {100 * v['SR']:.1f} % | {v['MPJPE-G']:.1f} | {v['MPJPE']:.1f} | "
-                     f"{v['ACC']:.2f} | {v['VEL']:.2f} |")
+                     f"{v['ACC']:.2f} | {v['VEL']:.2f} | {v['survived_s']:.2f} of {v['clip_s']:.1f} |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
     return summ
 
