@@ -41,7 +41,7 @@ import numpy as np
 from physhmr.runtime.pose import OneEuroFilter
 from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk
-from physhmr.sim.motion import nearest_branch
+from physhmr.sim.rotations import nearest_branch
 from physhmr.sim.retarget import fk_numpy
 
 NUM_SITES = len(sk.SITE_NAMES)

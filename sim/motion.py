@@ -111,7 +111,7 @@ def local_quat_to_hinges(local_quat: np.ndarray, reference: np.ndarray | None = 
     xyz = rot.quat_to_xyz(q)  # (T, 23, 3), b in [-pi/2, pi/2]
     if reference is not None:
         ref = np.asarray(reference, dtype=np.float64).reshape(T, sk.NUM_JOINTS, 3)
-        return nearest_branch(xyz, ref).reshape(T, sk.NUM_HINGES)
+        return rot.nearest_branch(xyz, ref).reshape(T, sk.NUM_HINGES)
     lo = sk.HINGE_LIMITS[:, 0].reshape(sk.NUM_JOINTS, 3)
     hi = sk.HINGE_LIMITS[:, 1].reshape(sk.NUM_JOINTS, 3)
     alt = np.stack([xyz[..., 0] + np.pi, np.pi - xyz[..., 1], xyz[..., 2] + np.pi], axis=-1)
@@ -133,23 +133,6 @@ def local_quat_to_hinges(local_quat: np.ndarray, reference: np.ndarray | None = 
         out[t] = best
         prev = best
     return out.reshape(T, sk.NUM_HINGES)
-
-
-def nearest_branch(xyz: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """Of the equivalent intrinsic x-y-z solutions of each rotation (mod 2 pi), the one nearest ref."""
-    two_pi = 2 * np.pi
-    alt = np.stack([xyz[..., 0] + np.pi, np.pi - xyz[..., 1], xyz[..., 2] + np.pi], axis=-1)
-    best, best_d = None, None
-    for cand in (xyz, alt):
-        cand = cand - two_pi * np.round((cand - ref) / two_pi)
-        d = np.abs(cand - ref).sum(-1)
-        if best is None:
-            best, best_d = cand, d
-        else:
-            take = d < best_d
-            best = np.where(take[..., None], cand, best)
-            best_d = np.where(take, d, best_d)
-    return best
 
 
 @dataclass

@@ -178,32 +178,32 @@ def quat_to_xyz(q: np.ndarray) -> np.ndarray:
     return mat_to_xyz(quat_to_mat(q))
 
 
-def unwrap_xyz(angles: np.ndarray) -> np.ndarray:
-    """Keep a (T, ..., 3) sequence of intrinsic x-y-z angles on one continuous branch.
+def nearest_branch(xyz: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Of the equivalent intrinsic x-y-z solutions of each rotation (mod 2 pi), the one nearest ref.
 
-    Each frame picks, of the two equivalent solutions (a, b, c) and (a+pi, pi-b, c+pi) (each
-    angle also modulo 2 pi), the one nearest the previous frame.
+    The two solutions are (a, b, c) and (a + pi, pi - b, c + pi), each angle also modulo 2 pi.
     """
-    angles = np.array(angles, dtype=np.float64, copy=True)
-    if angles.shape[0] < 2:
-        return angles
     two_pi = 2 * np.pi
+    alt = np.stack([xyz[..., 0] + np.pi, np.pi - xyz[..., 1], xyz[..., 2] + np.pi], axis=-1)
+    best, best_d = None, None
+    for cand in (xyz, alt):
+        cand = cand - two_pi * np.round((cand - ref) / two_pi)
+        d = np.abs(cand - ref).sum(-1)
+        if best is None:
+            best, best_d = cand, d
+        else:
+            take = d < best_d
+            best = np.where(take[..., None], cand, best)
+            best_d = np.where(take, d, best_d)
+    return best
+
+
+def unwrap_xyz(angles: np.ndarray) -> np.ndarray:
+    """Keep a (T, ..., 3) sequence of intrinsic x-y-z angles on one continuous branch:
+    each frame takes the solution nearest the previous frame (:func:`nearest_branch`)."""
+    angles = np.array(angles, dtype=np.float64, copy=True)
     for t in range(1, angles.shape[0]):
-        prev = angles[t - 1]
-        cur = angles[t]
-        alt = np.stack([cur[..., 0] + np.pi, np.pi - cur[..., 1], cur[..., 2] + np.pi], axis=-1)
-        best = None
-        best_d = None
-        for cand in (cur, alt):
-            cand = cand - two_pi * np.round((cand - prev) / two_pi)
-            d = np.abs(cand - prev).sum(-1)
-            if best is None:
-                best, best_d = cand, d
-            else:
-                take = d < best_d
-                best = np.where(take[..., None], cand, best)
-                best_d = np.where(take, d, best_d)
-        angles[t] = best
+        angles[t] = nearest_branch(angles[t], angles[t - 1])
     return angles
 
 
