@@ -10,18 +10,11 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
 def _overrides(items: list[str]) -> dict:
-    out: dict = {}
-    for item in items:
-        key, _, val = item.partition("=")
-        sec, _, fld = key.partition(".")
-        if not fld or not _:
-            raise SystemExit(f"--set {item!r}: expected SECTION.KEY=VALUE")
-        try:
-            v = json.loads(val)
-        except json.JSONDecodeError:
-            v = val
-        out.setdefault(sec, {})[fld] = v
-    return out
+    from .config import parse_overrides
+    try:
+        return parse_overrides(items)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def _train_teacher(args) -> int:

@@ -152,6 +152,23 @@ def _merge(dc, data: dict[str, Any], where: str):
     return dc
 
 
+def parse_overrides(items: list[str]) -> dict:
+    """``["run.max_iters=10", ...]`` (values parsed as JSON, else kept as strings) -> nested dict."""
+    import json
+    out: dict = {}
+    for item in items:
+        key, eq, val = item.partition("=")
+        sec, _, fld = key.partition(".")
+        if not fld or not eq:
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            v = json.loads(val)
+        except json.JSONDecodeError:
+            v = val
+        out.setdefault(sec, {})[fld] = v
+    return out
+
+
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> TeacherConfig:
     cfg = TeacherConfig()
     if path is not None:

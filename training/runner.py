@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import os
 import random
 import resource
@@ -27,7 +26,7 @@ import torch.distributed as dist
 
 from physhmr.sim import obs_spec, skeleton as sk
 
-from .config import TeacherConfig, load_config
+from .config import TeacherConfig, load_config, parse_overrides
 from .imitation_env import ImitationEnv
 from .ppo import PPO, ActorCritic
 from .reference import ReferenceBank
@@ -329,17 +328,10 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON",
                     help="override a config field, e.g. --set run.max_iters=10")
     args = ap.parse_args(argv)
-    overrides: dict = {}
-    for item in args.set:
-        key, _, val = item.partition("=")
-        sec, _, fld = key.partition(".")
-        if not fld:
-            raise SystemExit(f"--set {item!r}: expected SECTION.KEY=VALUE")
-        try:
-            v = json.loads(val)
-        except json.JSONDecodeError:
-            v = val
-        overrides.setdefault(sec, {})[fld] = v
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
     cfg = load_config(args.config, overrides)
     runner = TeacherRunner(cfg, resume=args.resume)
     runner.train()
