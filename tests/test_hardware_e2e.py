@@ -372,7 +372,12 @@ def test_dynamixel_port_lost(motion, caplog):
         rc.driver.port.ser.close()  # the USB adapter is unplugged under the driver
         wait_state(rc, motion, "safe", 1.0)
         assert any(f.kind.value == "bus_lost" for f in rc.status().faults)
-        drive(rc, motion, 0.7)  # updates go on; the controller reopens the port (the pty is still there)
+        # updates go on; the controller reopens the port (the pty is still there). Reconnects are tried
+        # every 0.5 s; on a loaded host one try can take longer, so drive until it happened (≤ 5 s).
+        deadline = time.monotonic() + 5.0
+        drive(rc, motion, 0.7)
+        while ("bus reconnected" not in caplog.text or rc.status().bus_lost) and time.monotonic() < deadline:
+            drive(rc, motion, 0.2)
         assert "bus reconnected" in caplog.text
         st = rc.status()
         assert st.state == "safe" and not st.bus_lost  # reconnected, but safe until start()
