@@ -280,11 +280,12 @@ class TeacherRunner:
 
         def _term(signum, frame):  # finish the current iteration, then checkpoint and return
             stop["flag"] = True
-        old = None
-        try:
-            old = signal.signal(signal.SIGTERM, _term)
-        except ValueError:  # not the main thread
-            pass
+        old = {}
+        for sig in (signal.SIGTERM, signal.SIGHUP):  # SIGHUP: torchrun forwards it when its terminal goes away
+            try:
+                old[sig] = signal.signal(sig, _term)
+            except ValueError:  # not the main thread
+                pass
         start = time.monotonic()
         last_ck = time.monotonic()
         bar = None
@@ -304,11 +305,13 @@ class TeacherRunner:
                 if time.monotonic() - last_ck > 60 * cfg.run.checkpoint_minutes:
                     self.save_checkpoint()
                     last_ck = time.monotonic()
-                if cfg.run.max_iters and done_iters >= cfg.run.max_iters:
-                    break
-                if cfg.run.max_minutes and time.monotonic() - start > 60 * cfg.run.max_minutes:
-                    break
-                if stop["flag"]:
+                quit_now = bool(stop["flag"]) or bool(cfg.run.max_iters and done_iters >= cfg.run.max_iters) \
+                    or bool(cfg.run.max_minutes and time.monotonic() - start > 60 * cfg.run.max_minutes)
+                if self.world > 1:  # every rank leaves at the same iteration (no rank left waiting in a collective)
+                    flag = torch.tensor([float(quit_now)])
+                    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+                    quit_now = bool(flag.item() > 0)
+                if quit_now:
                     break
         except KeyboardInterrupt:
             pass
@@ -316,8 +319,8 @@ class TeacherRunner:
             self.save_checkpoint()
             if bar is not None:
                 bar.close()
-            if old is not None:
-                signal.signal(signal.SIGTERM, old)
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
         return row
 
 
