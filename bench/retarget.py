@@ -34,6 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
 BEGIN, END = "<!-- retarget-report -->", "<!-- /retarget-report -->"
 LEGS = ("L_Hip", "L_Knee", "L_Ankle", "L_Toe", "R_Hip", "R_Knee", "R_Ankle", "R_Toe")
 ARMS = ("L_Elbow", "L_Wrist", "R_Elbow", "R_Wrist")
+FEET = ("L_Ankle", "L_Toe", "R_Ankle", "R_Toe")
+TRUNK = ("Torso", "Spine", "Chest", "Neck", "Head", "L_Thorax", "R_Thorax")
 
 
 @dataclass
@@ -45,7 +47,9 @@ class ClipRow:
     err_max: float
     err0_mean: float       # m, rotation transfer only
     per_body: np.ndarray   # (K,) mean error per position-mapped body
-    err_legs: float        # m, hips, knees, ankles, toes (fitted firmly)
+    err_legs: float        # m, hips, knees, ankles, toes
+    err_feet: float        # m, ankles, toes (fitted firmest)
+    trunk_dev: float       # deg, per frame the largest |refined - transferred| trunk hinge, mean over frames
     err_arms: float        # m, elbows, wrists (fitted lightly)
     jump: float            # rad, largest per-frame hinge change
     limit_frac: float      # fraction of frames with any hinge > 1 deg outside its limits
@@ -79,9 +83,15 @@ def clip_row(res: RetargetResult) -> ClipRow:
     jump = float(np.abs(np.diff(c.hinges, axis=0)).max()) if c.num_frames > 1 else 0.0
     legs = [res.error_bodies.index(b) for b in LEGS if b in res.error_bodies]
     arms = [res.error_bodies.index(b) for b in ARMS if b in res.error_bodies]
+    feet = [res.error_bodies.index(b) for b in FEET if b in res.error_bodies]
+    trunk_dev = float("nan")
+    if res.transfer_hinges is not None and res.transfer_hinges.shape == c.hinges.shape:
+        ti = np.concatenate([3 * sk.JOINT_BODIES.index(b) + np.arange(3) for b in TRUNK])
+        trunk_dev = float(np.degrees(np.abs(c.hinges[:, ti] - res.transfer_hinges[:, ti]).max(axis=1).mean()))
     return ClipRow(c.name, group, c.num_frames, float(res.error_refined.mean()), float(res.error_refined.max()),
                    float(res.error_transfer.mean()), res.error_refined.mean(axis=0),
-                   float(res.error_refined[:, legs].mean()), float(res.error_refined[:, arms].mean()), jump, float(out.mean()),
+                   float(res.error_refined[:, legs].mean()), float(res.error_refined[:, feet].mean()), trunk_dev,
+                   float(res.error_refined[:, arms].mean()), jump, float(out.mean()),
                    fm.sliding_mm_per_frame, fm.max_penetration_mm, fs_src, contact_src)
 
 
@@ -96,23 +106,24 @@ def markdown(rows: list[ClipRow], bodies: tuple[str, ...], seconds: float, n_fil
     lines.append(f"{len(rows)} of {n_files} clips ({frames} frames at 30 fps) retargeted in {seconds:.0f} s on this "
                  f"2-core machine ({seconds / max(len(rows), 1):.2f} s a clip); {len(failures)} file(s) failed.")
     lines.append("")
-    lines.append("Errors: distance from each humanoid joint to its scaled source joint, frame-weighted means over "
-                 "clips; legs = hips, knees, ankles, toes; arms = elbows, wrists; all = the 19 mapped joints "
-                 "(with the pelvis, neck, head, thorax and shoulder joints, reported but not fitted: see Limits); "
-                 "\"max\" over all frames and joints. FS in mm/frame, penetration in mm.")
+    lines.append("Errors: distance from each humanoid joint to its source joint (the source scaled uniformly), "
+                 "frame-weighted means over clips; legs = hips, knees, ankles, toes; feet = ankles, toes; "
+                 "arms = elbows, wrists; all = the 19 mapped joints (all fitted); \"max\" over all frames and "
+                 "joints. Trunk dev = per frame the largest change of a spine/neck/head/clavicle hinge from the "
+                 "rotation transfer, mean over frames (deg). FS in mm/frame, penetration in mm.")
     lines.append("")
-    lines.append("| group | clips | frames | legs err (cm) | arms err (cm) | all 19 joints err (cm) | max (cm) "
-                 "| all, rotation transfer only (cm) | max hinge jump (rad) | frames outside limits | FS reference "
-                 "| FS source | max penetration |")
-    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    lines.append("| group | clips | frames | legs err (cm) | feet err (cm) | arms err (cm) | all 19 joints err (cm) "
+                 "| max (cm) | all, rotation transfer only (cm) | trunk dev (deg) | max hinge jump (rad) "
+                 "| frames outside limits | FS reference | FS source | max penetration |")
+    lines.append("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     groups = defaultdict(list)
     for r in rows:
         groups[r.group].append(r)
 
     def row(label, rs):
         return (f"| {label} | {len(rs)} | {sum(r.frames for r in rs)} | {_wavg(rs, 'err_legs') * 100:.2f} | "
-                f"{_wavg(rs, 'err_arms') * 100:.2f} | {_wavg(rs, 'err_mean') * 100:.2f} | "
-                f"{max(r.err_max for r in rs) * 100:.1f} | {_wavg(rs, 'err0_mean') * 100:.2f} | "
+                f"{_wavg(rs, 'err_feet') * 100:.2f} | {_wavg(rs, 'err_arms') * 100:.2f} | {_wavg(rs, 'err_mean') * 100:.2f} | "
+                f"{max(r.err_max for r in rs) * 100:.1f} | {_wavg(rs, 'err0_mean') * 100:.2f} | {_wavg(rs, 'trunk_dev'):.1f} | "
                 f"{max(r.jump for r in rs):.2f} | {_wavg(rs, 'limit_frac') * 100:.1f} % | {_wavg(rs, 'fs_ref'):.2f} | "
                 f"{_wavg(rs, 'fs_src'):.2f} | {max(r.pen_ref for r in rs):.1f} |")
 
@@ -129,6 +140,10 @@ def markdown(rows: list[ClipRow], bodies: tuple[str, ...], seconds: float, n_fil
     worst = sorted(rows, key=lambda r: -r.err_mean)[:5]
     lines.append("")
     lines.append("Worst clips by mean error: " + ", ".join(f"{r.name} ({r.err_mean * 100:.1f} cm)" for r in worst) + ".")
+    wr = [r for r in rows if r.group.split(" ", 1)[-1].startswith(("wave", "raise"))]
+    if wr:
+        w = max(wr, key=lambda r: r.jump)
+        lines.append(f"Largest per-frame hinge jump on the {len(wr)} wave and raise clips: {w.jump:.2f} rad ({w.name}).")
     jumps = sorted(rows, key=lambda r: -r.jump)[:5]
     lines.append("Largest hinge jumps: " + ", ".join(f"{r.name} ({r.jump:.2f} rad)" for r in jumps) + ".")
     for path, msg in failures:

@@ -293,7 +293,8 @@ def _min_rotation(u: np.ndarray, v: np.ndarray) -> np.ndarray:
 class RefineOptions:
     iterations: int = 10
     prior: float = 3e-3          # weight of (hinge - rotation transfer)^2, m^2 per rad^2
-    trunk_prior: float = 0.3     # the same for Torso, Spine, Chest, Neck, Head, L/R_Thorax (keeps the spine as the source has it)
+    trunk_prior: float = 0.3     # Torso, Spine, Chest, Neck, Head, L/R_Thorax: weight of the deviation beyond ``trunk_free``
+    trunk_free: float = 0.0      # rad: a band around the rotation transfer in which the trunk hinges pay ``prior`` only
     root_prior: float = 1e-3     # weight of the root rotation change, m^2 per rad^2
     limit_weight: float = 0.3    # weight of squared limit violations, m^2 per rad^2
     damping: float = 1e-4        # initial Levenberg damping
@@ -311,6 +312,7 @@ class RetargetResult:
     error_refined: np.ndarray          # (T, K) after the position refinement (equal if not refined)
     error_bodies: tuple[str, ...]      # the K target bodies with a position target
     target_positions: np.ndarray       # (T, K, 3) scaled source positions (after the height offset)
+    transfer_hinges: np.ndarray | None = None  # (T, 69) hinges of the rotation transfer (before refinement)
 
 
 def source_scale(motion: BvhMotion, jmap: JointMap) -> float:
@@ -482,7 +484,7 @@ def retarget(motion: BvhMotion, jmap: JointMap, *, name: str | None = None, meta
             clip = clip.with_root_offset([0.0, 0.0, dz])
             src = src + np.array([0.0, 0.0, dz])
     clip.meta["height_offset"] = f"{dz:.6f}"
-    return RetargetResult(clip, scale, dz, err0, err1, bodies, src)
+    return RetargetResult(clip, scale, dz, err0, err1, bodies, src, hinges0)
 
 
 def refine_positions(root_pos: np.ndarray, root_R: np.ndarray, hinges0: np.ndarray, kidx: np.ndarray,
@@ -522,10 +524,19 @@ def refine_positions(root_pos: np.ndarray, root_R: np.ndarray, hinges0: np.ndarr
 _TRUNK = np.repeat([b in ("Torso", "Spine", "Chest", "Neck", "Head", "L_Thorax", "R_Thorax") for b in sk.JOINT_BODIES], 3)
 
 
-def _prior_weights(opt: "RefineOptions") -> np.ndarray:
-    """(69,) prior weight per hinge: the trunk's is ``trunk_prior`` (its rotations come straight
-    from the source spine; positions alone would bend it to make up for proportions)."""
-    return np.where(_TRUNK, opt.trunk_prior, opt.prior)
+def _prior_terms(q: np.ndarray, q0: np.ndarray, opt: "RefineOptions") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The prior toward the rotation transfer q0: (cost per frame (T,), gradient (T,69), Gauss-Newton
+    diagonal (T,69)).  The trunk's hinges (spine, neck, head, clavicles: their rotations come straight
+    from the source; positions alone would fold the spine to make up for proportions) pay
+    ``trunk_prior`` on the part of |q - q0| beyond ``trunk_free`` (0 by default: the whole
+    deviation) and ``prior`` on the rest; every other hinge pays ``prior`` |q - q0|^2."""
+    d = q - q0
+    exc = np.where(_TRUNK, np.sign(d) * np.maximum(np.abs(d) - opt.trunk_free, 0.0), 0.0)
+    inner = np.where(_TRUNK, d - exc, d)
+    cost = opt.prior * (inner ** 2).sum(-1) + opt.trunk_prior * (exc ** 2).sum(-1)
+    grad = opt.prior * inner + opt.trunk_prior * exc
+    diag = np.where(_TRUNK & (np.abs(d) >= opt.trunk_free), opt.trunk_prior, opt.prior)
+    return cost, grad, diag
 
 
 def _neighbour_mean(q: np.ndarray, radius: int) -> np.ndarray:
@@ -547,7 +558,7 @@ def _refine_cost(rp, R, q, R0, q0, m, kidx, target, sw, opt) -> np.ndarray:
     pos, _, _ = fk_numpy(rp, R, q)
     lo, hi = sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]
     c = (((pos[:, kidx] - target) * sw) ** 2).sum(axis=(1, 2))
-    c += (_prior_weights(opt) * (q - q0) ** 2).sum(-1)
+    c += _prior_terms(q, q0, opt)[0]
     w = rot.quat_to_axis_angle(rot.mat_to_quat(R @ np.swapaxes(R0, -1, -2)))
     c += opt.root_prior * (w ** 2).sum(-1)
     viol = np.where(q > hi, q - hi, np.where(q < lo, q - lo, 0.0))
@@ -579,12 +590,13 @@ def _lm_step(rp, R, q, R0, q0, m, kidx, target, sw, mu, opt):
     g = np.einsum("tin,ti->tn", J, r)
     e = rot.quat_to_axis_angle(rot.mat_to_quat(R @ np.swapaxes(R0, -1, -2)))
     g[:, 3:6] += opt.root_prior * e
-    g[:, 6:] += _prior_weights(opt) * (q - q0)
+    _, pg, pd = _prior_terms(q, q0, opt)
+    g[:, 6:] += pg
     viol = np.where(q > hi, q - hi, np.where(q < lo, q - lo, 0.0))
     g[:, 6:] += opt.limit_weight * viol
     diag = np.zeros((T, n))
     diag[:, 3:6] = opt.root_prior
-    diag[:, 6:] = _prior_weights(opt) + opt.limit_weight * (viol != 0.0)
+    diag[:, 6:] = pd + opt.limit_weight * (viol != 0.0)
     if m is not None:
         g[:, 6:] += m[1] * (q - m[0])
         diag[:, 6:] += m[1]
