@@ -14,11 +14,12 @@ Pipeline (:func:`retarget`):
    spread over its target bodies (``weights``: fractional powers of L along the chain); target
    bodies no source joint maps to (Bandai has no hands) are held at zero.  Local rotations are
    decomposed into the 69 hinge angles on one continuous branch.
-4. Position refinement: the source is scaled uniformly to the humanoid (``scale = "legs"``: the
-   ratio of hip-knee-ankle lengths), and a Levenberg-Marquardt solve over (root position, root
-   rotation, 69 hinges), vectorised over frames, moves the mapped joints onto the scaled source
-   joint positions with the map's per-joint weights; a prior keeps the hinges near the rotation
-   transfer (much stiffer on the spine, so proportions are not made up by folding it), a penalty
+4. Position refinement: the source is scaled uniformly to the humanoid (the map's ``scale``: a
+   number, or ``"legs"`` for the ratio of hip-knee-ankle lengths), and a Levenberg-Marquardt solve
+   over (root position, root rotation, 69 hinges), vectorised over frames, moves the mapped joints
+   onto the scaled source joint positions with the map's per-joint weights; a prior keeps the
+   hinges near the rotation transfer (much stiffer on the spine beyond an optional free band
+   ``trunk_free``, so proportions are not made up by folding it), a penalty
    keeps them inside the skeleton's limits, and a temporal smoothness term carries the arms
    through gimbal lock without jumps (see :func:`refine_positions`).
 5. Height offset: the clip is shifted vertically so the feet's soles (the foot and toe boxes of
@@ -74,6 +75,10 @@ class JointMap:
     positions: dict[str, str]          # target body -> source joint whose position it should match
     position_weights: dict[str, float] = field(default_factory=dict)
     root: str = "Pelvis"
+    # target body -> (source joint, source joint whose frame carries the offset, offset (m) in the
+    # body frame our transfer gives that joint): the point the refinement fits instead of the
+    # [positions] joint (errors stay against the latter)
+    fit_points: dict[str, tuple[str, str, tuple[float, float, float]]] = field(default_factory=dict)
     source_path: str = "<memory>"
 
     @classmethod
@@ -139,6 +144,7 @@ class JointMap:
                                         f"got {direction!r}")
                 direction = tuple(float(x) for x in direction)
             rots.append(RotationMap(sname, targets, weights, r.get("child"), twist, direction))
+        by_source_names = {r.source for r in rots}
         root = data.get("root", "Pelvis")
         if root not in seen_targets:
             raise RetargetError(f"{source_path}: the root body {root!r} has no source rotation")
@@ -152,8 +158,36 @@ class JointMap:
         for t in pw:
             if t not in positions:
                 raise RetargetError(f"{source_path}: [position_weights] {t!r} is not in [positions]")
+        fit_points = {}
+        for t, spec in data.get("fit_points", {}).items():
+            where = f"{source_path}: [fit_points.{t}]"
+            if t not in positions:
+                raise RetargetError(f"{where}: {t!r} is not in [positions] (its error is reported against that joint)")
+            if not isinstance(spec, dict) or "joint" not in spec:
+                raise RetargetError(f"{where}: needs joint = \"<source joint>\", optionally frame = \"<source joint>\" "
+                                    f"and offset = \"<body>\", \"-<body>\" or [x, y, z] (m)")
+            j = spec["joint"]
+            fr = spec.get("frame", j)
+            if fr not in by_source_names:
+                raise RetargetError(f"{where}: frame joint {fr!r} has no [rotations.{fr}] (its aligned frame carries the offset)")
+            off = spec.get("offset", [0.0, 0.0, 0.0])
+            if isinstance(off, str):
+                body = off.lstrip("-")
+                if body not in sk.BODY_INDEX:
+                    raise RetargetError(f"{where}: offset {off!r} names no body of our skeleton "
+                                        f"(\"<body>\" / \"-<body>\": that body's offset from its parent)")
+                vec = tuple(float(x) * (-1.0 if off.startswith("-") else 1.0) for x in sk.OFFSETS[sk.BODY_INDEX[body]])
+            else:
+                try:
+                    vec = tuple(float(x) for x in off)
+                except (TypeError, ValueError):
+                    vec = ()
+                if len(vec) != 3 or not np.all(np.isfinite(vec)):
+                    raise RetargetError(f"{where}: offset must be \"<body>\" / \"-<body>\" (that body's offset "
+                                        f"from its parent in our skeleton table) or a finite 3-vector in metres, got {off!r}")
+            fit_points[t] = (j, fr, vec)
         return cls(data.get("name", Path(source_path).stem), units, up, scale, tuple(rots), positions, pw,
-                   root, source_path)
+                   root, fit_points, source_path)
 
     def check_source(self, motion: BvhMotion) -> None:
         """Raise naming the map, the file and the joint when the map names a joint the BVH lacks."""
@@ -166,6 +200,10 @@ class JointMap:
         for t, j in self.positions.items():
             if j not in names:
                 raise RetargetError(f"{self.source_path}: joint {j!r} (positions.{t}) is not in {motion.source}")
+        for t, (j, fr, _) in self.fit_points.items():
+            if j not in names or fr not in names:
+                j = j if j not in names else fr
+                raise RetargetError(f"{self.source_path}: joint {j!r} (fit_points.{t}) is not in {motion.source}")
 
     @classmethod
     def identity(cls, up: str = "y", units: str = "cm") -> "JointMap":
@@ -313,6 +351,8 @@ class RetargetResult:
     error_bodies: tuple[str, ...]      # the K target bodies with a position target
     target_positions: np.ndarray       # (T, K, 3) scaled source positions (after the height offset)
     transfer_hinges: np.ndarray | None = None  # (T, 69) hinges of the rotation transfer (before refinement)
+    error_fit: np.ndarray | None = None  # (T, K) after refinement, against the points it fitted
+    # (differs from error_refined only for bodies with a [fit_points] entry)
 
 
 def source_scale(motion: BvhMotion, jmap: JointMap) -> float:
@@ -452,13 +492,20 @@ def retarget(motion: BvhMotion, jmap: JointMap, *, name: str | None = None, meta
              refine: RefineOptions | None = RefineOptions(), height_offset: bool = True) -> RetargetResult:
     """Retarget a BVH motion to the humanoid (see the module docstring). ``refine=None`` skips step 4."""
     name = name or Path(motion.source).stem
-    root_R, local_R, gpos, _ = transfer_rotations(motion, jmap)
+    root_R, local_R, gpos, grot = transfer_rotations(motion, jmap)
     scale = source_scale(motion, jmap)
     T = motion.num_frames
     bodies = tuple(b for b in sk.BODY_NAMES if b in jmap.positions)
     kidx = np.array([sk.BODY_INDEX[b] for b in bodies])
     src = np.stack([gpos[:, motion.index(jmap.positions[b])] for b in bodies], axis=1) * scale  # (T, K, 3)
-    root_pos = src[:, bodies.index(jmap.root)].copy()
+    fit = src.copy()  # what the refinement fits: the [positions] joints, or the map's [fit_points]
+    if jmap.fit_points:
+        align = rest_alignment(motion, jmap)
+        for b, (j, fr, off) in jmap.fit_points.items():
+            fi = motion.index(fr)
+            rg = grot[:, fi] @ align[fr].T  # that joint's rotation in our body frames (as the transfer poses it)
+            fit[:, bodies.index(b)] = gpos[:, motion.index(j)] * scale + rg @ np.asarray(off)
+    root_pos = fit[:, bodies.index(jmap.root)].copy()
     lq = rot.mat_to_quat(local_R)
     hinges = local_quat_to_hinges(lq)
     hinges0 = hinges.copy()
@@ -466,11 +513,12 @@ def retarget(motion: BvhMotion, jmap: JointMap, *, name: str | None = None, meta
     err0 = np.linalg.norm(pos0[:, kidx] - src, axis=-1)
     if refine is not None and refine.iterations > 0:
         w = np.array([jmap.position_weights.get(b, 1.0) for b in bodies])
-        root_pos, root_R, hinges = refine_positions(root_pos, root_R, hinges0, kidx, src, w, refine)
+        root_pos, root_R, hinges = refine_positions(root_pos, root_R, hinges0, kidx, fit, w, refine)
         pos1, _, _ = fk_numpy(root_pos, root_R, hinges)
         err1 = np.linalg.norm(pos1[:, kidx] - src, axis=-1)
     else:
-        err1 = err0
+        pos1, err1 = pos0, err0
+    err_fit = np.linalg.norm(pos1[:, kidx] - fit, axis=-1)
     root_quat = rot.mat_to_quat(root_R)
     meta = dict(meta or {})
     meta.setdefault("source", str(motion.source))
@@ -484,7 +532,7 @@ def retarget(motion: BvhMotion, jmap: JointMap, *, name: str | None = None, meta
             clip = clip.with_root_offset([0.0, 0.0, dz])
             src = src + np.array([0.0, 0.0, dz])
     clip.meta["height_offset"] = f"{dz:.6f}"
-    return RetargetResult(clip, scale, dz, err0, err1, bodies, src, hinges0)
+    return RetargetResult(clip, scale, dz, err0, err1, bodies, src, hinges0, err_fit)
 
 
 def refine_positions(root_pos: np.ndarray, root_R: np.ndarray, hinges0: np.ndarray, kidx: np.ndarray,

@@ -68,6 +68,28 @@ def test_refinement_pulls_joints_onto_the_targets():
     assert np.allclose(h[:, hand], h0[:, hand], atol=1e-6)
 
 
+def test_trunk_free_band_bounds_the_spine():
+    """Targets that need the spine bent 0.3 rad: a stiff trunk (trunk_free = 0) keeps it near the
+    rotation transfer; a band lets it bend up to the band's edge and no further."""
+    clip = random_motion(seed=9, duration=0.3, amplitude=0.3)
+    i = 3 * sk.JOINT_BODIES.index("Torso") + 1                 # Torso about y (forward bend)
+    h_tgt = clip.hinges.copy()
+    h_tgt[:, i] += 0.3
+    R0 = rot.quat_to_mat(clip.root_quat)
+    kidx = np.arange(sk.NUM_BODIES)
+    target = fk_numpy(clip.root_pos, R0, h_tgt)[0]
+    trunk = [3 * sk.JOINT_BODIES.index(b) + a for b in ("Torso", "Spine", "Chest", "Neck", "Head") for a in range(3)]
+    devs, errs = {}, {}
+    for band in (0.0, 0.15):
+        opt = RefineOptions(smooth=0.0, smooth_base=0.0, trunk_free=band, iterations=15)
+        rp, R, h = refine_positions(clip.root_pos, R0, clip.hinges, kidx, target, np.ones(sk.NUM_BODIES), opt)
+        devs[band] = np.abs(h - clip.hinges)[:, trunk].max()
+        errs[band] = np.linalg.norm(fk_numpy(rp, R, h)[0] - target, axis=-1).mean()
+    assert devs[0.0] < 0.05
+    assert 0.1 < devs[0.15] < 0.15 + 0.03
+    assert errs[0.15] < errs[0.0]
+
+
 def test_map_errors_name_the_problem(tmp_path):
     good = load_map()
     base = tmp_path / "m.toml"
@@ -119,21 +141,44 @@ def test_bandai_wave_and_raise_stay_continuous(name):
     assert jump[worst] < 0.3, f"{name}: {sk.HINGE_NAMES[worst]} jumps {jump[worst]:.3f} rad in one frame"
 
 
+LEGS = ("L_Hip", "L_Knee", "L_Ankle", "L_Toe", "R_Hip", "R_Knee", "R_Ankle", "R_Toe")
+FEET = ("L_Ankle", "L_Toe", "R_Ankle", "R_Toe")
+TRUNK = ("Torso", "Spine", "Chest", "Neck", "Head", "L_Thorax", "R_Thorax")
+
+
 @needs_bandai
 @pytest.mark.parametrize("name", ["dataset-1_walk_normal_001", "dataset-1_kick_normal_001",
                                   "dataset-2_walk-turn-left_normal_001"])
 def test_bandai_feet_do_not_penetrate_and_joints_match(name):
+    from physhmr.sim.metrics import contact_mask, foot_sliding
+
     res = retarget(read_bvh(_bandai(name)), load_map())
     sole = sole_heights(res.clip.body_pos, res.clip.body_quat)
     assert sole.min() >= -0.01, f"{name}: a sole is {-sole.min() * 100:.1f} cm below the floor"
     fm = foot_metrics(res.clip)
     assert fm.max_penetration_mm <= 10.0
-    legs = [res.error_bodies.index(b) for b in ("L_Hip", "L_Knee", "L_Ankle", "L_Toe", "R_Hip", "R_Knee", "R_Ankle", "R_Toe")]
-    assert res.error_refined[:, legs].mean() < 0.025, "legs (fitted firmly) do not match the scaled source"
-    assert res.error_refined[:, legs].mean() < 0.5 * res.error_transfer[:, legs].mean()
+    e = res.error_refined
+    assert len(res.error_bodies) == 19
+
+    def idx(names):
+        return [res.error_bodies.index(b) for b in names]
+
+    # every mapped joint is fitted: all 19 well below the rotation transfer's error
+    assert e.mean() < 0.045, f"{name}: all-joint mean {e.mean() * 100:.2f} cm"
+    assert e.mean() < 0.7 * res.error_transfer.mean()
+    # the feet are fitted firmest (contact), the legs as a whole within the proportion difference
+    assert e[:, idx(FEET)].mean() < 0.02, f"{name}: feet {e[:, idx(FEET)].mean() * 100:.2f} cm"
+    assert e[:, idx(LEGS)].mean() < 0.04
     for b in ("L_Wrist", "R_Wrist"):
-        assert res.error_refined[:, res.error_bodies.index(b)].mean() < 0.08, b
+        assert e[:, res.error_bodies.index(b)].mean() < 0.04, b
+    # no foot sliding added: the retargeted feet slide about as much as the (scaled) source's
+    src_feet = res.target_positions[:, idx(FEET)]
+    fs_src = foot_sliding(src_feet, contact_mask(src_feet))
+    assert fm.sliding_mm_per_frame < 1.25 * fs_src + 0.2, f"{name}: FS {fm.sliding_mm_per_frame:.2f} vs source {fs_src:.2f}"
     # the spine keeps the source's shape: no folding to make up for the shorter Bandai torso
     h = res.clip.hinges.reshape(-1, sk.NUM_JOINTS, 3)
     for b in ("Torso", "Spine", "Chest"):
         assert np.median(np.abs(h[:, sk.JOINT_BODIES.index(b)])) < 0.3, b
+    ti = np.concatenate([3 * sk.JOINT_BODIES.index(b) + np.arange(3) for b in TRUNK])
+    dev = np.abs(res.clip.hinges[:, ti] - res.transfer_hinges[:, ti]).max(axis=1)
+    assert np.median(dev) < 0.1, f"{name}: trunk hinges moved {np.median(dev):.3f} rad from the rotation transfer"
