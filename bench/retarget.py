@@ -50,6 +50,7 @@ class ClipRow:
     err_legs: float        # m, hips, knees, ankles, toes
     err_feet: float        # m, ankles, toes (fitted firmest)
     trunk_dev: float       # deg, per frame the largest |refined - transferred| trunk hinge, mean over frames
+    pitch: np.ndarray      # deg, foot pitch (toe down > 0) on the clip's stance frames
     err_arms: float        # m, elbows, wrists (fitted lightly)
     jump: float            # rad, largest per-frame hinge change
     limit_frac: float      # fraction of frames with any hinge > 1 deg outside its limits
@@ -72,6 +73,22 @@ def source_foot_sliding(res: RetargetResult) -> tuple[float, float]:
     return float(fs), float(contact.mean())
 
 
+def stance_foot_pitch(clip) -> np.ndarray:
+    """Pitch (deg, toe down > 0) of each foot body on its stance frames: toe joint in contact by
+    DESIGN.md's rule and ankle joint < 12 cm high and slow.  Our zero ankle pose is a flat foot."""
+    from physhmr.sim import rotations as rot
+    from physhmr.sim.metrics import contact_mask
+
+    out = []
+    for side in "LR":
+        ai, ti = sk.BODY_INDEX[f"{side}_Ankle"], sk.BODY_INDEX[f"{side}_Toe"]
+        feet = clip.body_pos[:, [ai, ti]]
+        stance = contact_mask(feet)[:, 1] & contact_mask(feet, height=0.12)[:, 0]
+        R = rot.quat_to_mat(clip.body_quat[stance, ai])
+        out.append(np.degrees(np.arcsin(np.clip(-R[:, 2, 0], -1.0, 1.0))))
+    return np.concatenate(out)
+
+
 def clip_row(res: RetargetResult) -> ClipRow:
     c = res.clip
     meta = c.meta
@@ -91,6 +108,7 @@ def clip_row(res: RetargetResult) -> ClipRow:
     return ClipRow(c.name, group, c.num_frames, float(res.error_refined.mean()), float(res.error_refined.max()),
                    float(res.error_transfer.mean()), res.error_refined.mean(axis=0),
                    float(res.error_refined[:, legs].mean()), float(res.error_refined[:, feet].mean()), trunk_dev,
+                   stance_foot_pitch(c),
                    float(res.error_refined[:, arms].mean()), jump, float(out.mean()),
                    fm.sliding_mm_per_frame, fm.max_penetration_mm, fs_src, contact_src)
 
@@ -140,6 +158,11 @@ def markdown(rows: list[ClipRow], bodies: tuple[str, ...], seconds: float, n_fil
     worst = sorted(rows, key=lambda r: -r.err_mean)[:5]
     lines.append("")
     lines.append("Worst clips by mean error: " + ", ".join(f"{r.name} ({r.err_mean * 100:.1f} cm)" for r in worst) + ".")
+    pitch = np.concatenate([r.pitch for r in rows])
+    if pitch.size:
+        lines.append(f"Stance feet (toe joint in contact, ankle joint < 12 cm and slow; {pitch.size} foot-frames): "
+                     f"pitch median {np.median(pitch):.1f} deg toe-down, 10-90 % {np.percentile(pitch, 10):.1f} to "
+                     f"{np.percentile(pitch, 90):.1f} deg (0 = flat; the rotation transfer's median is ~0).")
     wr = [r for r in rows if r.group.split(" ", 1)[-1].startswith(("wave", "raise"))]
     if wr:
         w = max(wr, key=lambda r: r.jump)

@@ -68,6 +68,33 @@ def test_refinement_pulls_joints_onto_the_targets():
     assert np.allclose(h[:, hand], h0[:, hand], atol=1e-6)
 
 
+def test_fit_points_offset_in_the_transferred_frame(tmp_path):
+    """A fit point = a source joint + an offset turned by another joint's transferred rotation: on
+    our own skeleton, 'L_Ankle + the L_Toe offset in the L_Ankle frame' is exactly our toe joint."""
+    clip = random_motion(seed=4, duration=0.5, amplitude=0.8)
+    motion = read_bvh(write_bvh(tmp_path / "ours.bvh", clip_to_bvh(clip)))
+    base = JointMap.identity()
+    jm = JointMap(base.name, base.units, base.up, base.scale, base.rotations, base.positions,
+                  fit_points={"L_Toe": ("L_Ankle", "L_Ankle", tuple(sk.OFFSETS[sk.BODY_INDEX["L_Toe"]])),
+                              "R_Ankle": ("R_Toe", "R_Ankle", tuple(-sk.OFFSETS[sk.BODY_INDEX["R_Toe"]]))})
+    res = retarget(motion, jm, refine=None, height_offset=False)
+    assert res.error_fit.max() < 1e-5 and res.error_refined.max() < 1e-5
+
+
+def test_fit_points_errors_name_the_problem(tmp_path):
+    text = Path(load_map().source_path).read_text()
+    m = tmp_path / "m.toml"
+    m.write_text(text.replace('offset = "-L_Toe"', 'offset = "-L_Tow"'))
+    with pytest.raises(RetargetError, match=r"m\.toml: \[fit_points\.L_Ankle\]: offset '-L_Tow' names no body"):
+        JointMap.from_toml(m)
+    m.write_text(text.replace('frame = "Foot_L"', 'frame = "Fot_L"'))
+    with pytest.raises(RetargetError, match=r"\[fit_points\.L_Ankle\]: frame joint 'Fot_L' has no \[rotations\.Fot_L\]"):
+        JointMap.from_toml(m)
+    m.write_text(text.replace('offset = "-R_Toe"', 'offset = [1.0, "a", 2]'))
+    with pytest.raises(RetargetError, match=r"\[fit_points\.R_Ankle\]: offset must be"):
+        JointMap.from_toml(m)
+
+
 def test_trunk_free_band_bounds_the_spine():
     """Targets that need the spine bent 0.3 rad: a stiff trunk (trunk_free = 0) keeps it near the
     rotation transfer; a band lets it bend up to the band's edge and no further."""
@@ -164,13 +191,25 @@ def test_bandai_feet_do_not_penetrate_and_joints_match(name):
         return [res.error_bodies.index(b) for b in names]
 
     # every mapped joint is fitted: all 19 well below the rotation transfer's error
-    assert e.mean() < 0.045, f"{name}: all-joint mean {e.mean() * 100:.2f} cm"
-    assert e.mean() < 0.7 * res.error_transfer.mean()
-    # the feet are fitted firmest (contact), the legs as a whole within the proportion difference
-    assert e[:, idx(FEET)].mean() < 0.02, f"{name}: feet {e[:, idx(FEET)].mean() * 100:.2f} cm"
-    assert e[:, idx(LEGS)].mean() < 0.04
+    assert e.mean() < 0.05, f"{name}: all-joint mean {e.mean() * 100:.2f} cm"
+    assert e.mean() < 0.8 * res.error_transfer.mean()
+    # toes on Bandai's toes; ankles on their flat-foot points (Bandai's ankle stands 5 cm higher)
+    assert e[:, idx(("L_Toe", "R_Toe"))].mean() < 0.01
+    assert res.error_fit[:, idx(("L_Ankle", "R_Ankle"))].mean() < 0.02
+    assert e[:, idx(LEGS)].mean() < 0.05
     for b in ("L_Wrist", "R_Wrist"):
         assert e[:, res.error_bodies.index(b)].mean() < 0.04, b
+    # stance feet stay near flat (the zero ankle pose is a flat foot, as is the rotation transfer's)
+    c = res.clip
+    pitch = []
+    for side in "LR":
+        ai, ti = sk.BODY_INDEX[f"{side}_Ankle"], sk.BODY_INDEX[f"{side}_Toe"]
+        feet = c.body_pos[:, [ai, ti]]
+        stance = contact_mask(feet)[:, 1] & contact_mask(feet, height=0.12)[:, 0]
+        R = rot.quat_to_mat(c.body_quat[stance, ai])
+        pitch.append(np.degrees(np.arcsin(np.clip(-R[:, 2, 0], -1, 1))))
+    pitch = np.concatenate(pitch)
+    assert pitch.size > 10 and np.median(np.abs(pitch)) < 8.0, f"{name}: stance foot pitch {np.median(pitch):.1f} deg"
     # no foot sliding added: the retargeted feet slide about as much as the (scaled) source's
     src_feet = res.target_positions[:, idx(FEET)]
     fs_src = foot_sliding(src_feet, contact_mask(src_feet))
