@@ -201,9 +201,9 @@ class JointMap:
             if j not in names:
                 raise RetargetError(f"{self.source_path}: joint {j!r} (positions.{t}) is not in {motion.source}")
         for t, (j, fr, _) in self.fit_points.items():
-            if j not in names or fr not in names:
-                j = j if j not in names else fr
-                raise RetargetError(f"{self.source_path}: joint {j!r} (fit_points.{t}) is not in {motion.source}")
+            for name in (j, fr):
+                if name not in names:
+                    raise RetargetError(f"{self.source_path}: joint {name!r} (fit_points.{t}) is not in {motion.source}")
 
     @classmethod
     def identity(cls, up: str = "y", units: str = "cm") -> "JointMap":
