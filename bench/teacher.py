@@ -1,7 +1,7 @@
 """Teacher-training throughput: (control steps/s × mj_step per control step, during training incl. PPO
 updates) ÷ raw ``mj_step`` rate of the same model on the same threads; time per PPO update; peak RSS.
 
-    python bench/teacher.py [--iters 8] [--envs 96] [--library data/bandai_lib.npz]
+    python bench/teacher.py [--iters 8] [--envs N] [--library data/bandai_lib.npz]
 
 Uses the walk clips of the library when it exists, else procedural clips (sim/procedural.py).
 Training and the raw rate are measured back to back in one run.
@@ -45,7 +45,7 @@ def raw_mj_step_rate(nthread: int, n: int, seconds: float = 3.0) -> float:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iters", type=int, default=8)
-    ap.add_argument("--envs", type=int, default=96)
+    ap.add_argument("--envs", type=int, default=None, help="default: configs/teacher.toml's env.num_envs")
     ap.add_argument("--library", default="data/bandai_lib.npz")
     args = ap.parse_args(argv)
     from physhmr.training.config import load_config
@@ -53,7 +53,7 @@ def main(argv=None):
     from physhmr.training.runner import TeacherRunner, resolve
     with tempfile.TemporaryDirectory() as tmp:
         cfg = load_config("configs/teacher.toml" if resolve("configs/teacher.toml").is_file() else None,
-                          {"env": {"num_envs": args.envs}, "run": {"out_dir": tmp, "library": args.library,
+                          {"env": {"num_envs": args.envs} if args.envs else {}, "run": {"out_dir": tmp, "library": args.library,
                                                                      "clip_filter": ["walk"], "total_steps": 10 ** 12}})
         bank = None
         if not resolve(args.library).is_file():
@@ -65,12 +65,12 @@ def main(argv=None):
     sps = sum(cfg.ppo.horizon * cfg.env.num_envs for _ in rows) / sum(x["rollout_s"] + x["update_s"] for x in rows)
     upd = float(np.median([x["update_s"] for x in rows]))
     roll = float(np.median([x["rollout_s"] for x in rows]))
-    raw = raw_mj_step_rate(cfg.env.nthread, args.envs)
+    raw = raw_mj_step_rate(cfg.env.nthread, cfg.env.num_envs)
     ratio = sps * PHYSICS_SPEC.steps_per_control / raw
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"| envs | threads | training control steps/s | mj_step/s in training | raw mj_step/s | ratio | rollout s/iter | PPO update s/iter | peak RSS MB |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-    print(f"| {args.envs} | {cfg.env.nthread} | {sps:,.0f} | {sps * PHYSICS_SPEC.steps_per_control:,.0f} | {raw:,.0f} | "
+    print(f"| {cfg.env.num_envs} | {cfg.env.nthread} | {sps:,.0f} | {sps * PHYSICS_SPEC.steps_per_control:,.0f} | {raw:,.0f} | "
           f"{ratio:.2f} | {roll:.2f} | {upd:.2f} | {rss:,.0f} |")
 
 
