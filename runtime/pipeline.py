@@ -817,11 +817,8 @@ class Pipeline:
         try:
             sim_state = BodyState.from_sim(self.sim)
             if use_student:
-                from physhmr.sim.rotations import mat_to_quat, sixd_to_mat
-                feat = self._enc_out.feature
-                R_next = cam.T_hat_c2w[:3, :3] @ sixd_to_mat(np.asarray(self._enc_out.root_rot_next, np.float64)[None])[0]
-                root_next = mat_to_quat(R_next[None])[0]
-                fields_ = student_fields(sim_state, self.sim.site_pos[0], feat, root_next, pose, cam)
+                fields_ = student_fields(sim_state, self.sim.site_pos[0], self._enc_out.feature,
+                                         self._enc_out.root_rot_next, pose, cam)
                 targets = self.student.targets(fields_)
             elif self.teacher is not None:
                 ref = self.ref_state(cur_ref, nxt, self.dt)

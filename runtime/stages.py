@@ -388,18 +388,21 @@ class StudentPolicy:
         return self.bundle.action_offset + self.bundle.action_scale * np.clip(a, -1.0, 1.0)
 
 
-def student_fields(sim_state: BodyState, sim_sites: np.ndarray, feature: np.ndarray, root_rot_next_world: np.ndarray,
+def student_fields(sim_state: BodyState, sim_sites: np.ndarray, feature: np.ndarray, root_rot_next_cam: np.ndarray,
                    pose: PoseResult, camera: CameraModel) -> dict[str, np.ndarray]:
-    """The student's observation fields by obs_spec name (self obs, feature, Δτ, rays, ray_conf)."""
-    from physhmr.sim.rays import ray_displacements, split_ray_obs
-    tau = sim_state.body_quat[0, 0]
-    dtau = rot.quat_mul(rot.quat_conj(tau), np.asarray(root_rot_next_world, np.float64))
+    """The student's observation fields by obs_spec name (self, feature, delta_root_rot, rays, ray_conf),
+    built by ``sim.observations.student_obs`` (the one implementation the training env uses too)."""
+    from physhmr.sim.observations import student_obs
     px = camera.intrinsics.undistort_points(pose.landmarks_px[sk.RAY_SITE_BLAZEPOSE])
     conf = pose.confidence[sk.RAY_SITE_BLAZEPOSE].astype(np.float64)
-    r = ray_displacements(px, conf, camera.K, camera.T_hat_c2w, sim_sites[sk.RAY_SITE_INDEX], tau)
-    rays, rconf = split_ray_obs(r)
-    return {"self": self_obs(sim_state)[0], "feature": np.asarray(feature, np.float32).reshape(-1),
-            "delta_root_rot": rot.quat_to_6d(dtau[None])[0], "rays": rays, "ray_conf": rconf}
+    obs = student_obs(sim_state, np.asarray(sim_sites)[None], np.asarray(feature)[None],
+                      np.asarray(root_rot_next_cam, np.float64).reshape(1, 6), px[None], conf[None],
+                      camera.K, camera.T_hat_c2w)[0]
+    sl = obs_spec.STUDENT.slices()
+    out = {"self": obs[:obs_spec.SELF.size]}
+    for name in ("feature", "delta_root_rot", "rays", "ray_conf"):
+        out[name] = obs[sl[name]]
+    return out
 
 
 def find_bundles(policy: str | Path | None, teacher: str | Path | None) -> tuple[Path | None, Path | None]:

@@ -13,7 +13,8 @@ import numpy as np
 
 from . import obs_spec as spec
 from . import skeleton as sk
-from .rotations import heading_quat, heading_quat_inv, quat_conj, quat_mul, quat_rotate, quat_to_6d
+from .rotations import (heading_quat, heading_quat_inv, mat_to_quat, normalize, quat_conj, quat_mul, quat_rotate,
+                        quat_to_6d, sixd_to_mat)
 
 
 @dataclass
@@ -108,6 +109,34 @@ def amp_frame(body_pos, body_quat, body_vel, body_angvel, hinge_pos, hinge_vel) 
         quat_rotate(rq_b, rel).reshape(n, -1),
     ]
     return np.concatenate(parts, axis=1).astype(np.float32)
+
+
+def student_obs(sim: BodyState, sim_sites: np.ndarray, feature: np.ndarray, root_rot_next_cam: np.ndarray,
+                ray_px: np.ndarray, ray_conf: np.ndarray, K: np.ndarray, T_hat_c2w: np.ndarray) -> np.ndarray:
+    """The student's observation (N, 540), laid out as ``obs_spec.STUDENT``; the runtime and the
+    student's training env both build it here.
+
+    sim: the simulated humanoids; sim_sites (N, 19, 3) their keypoint sites (``skeleton.SITE_NAMES``
+    order, world); feature (N, 128) the encoder's F_t; root_rot_next_cam (N, 6) its τ̄_{t+1} in the
+    camera frame; ray_px (N, 12, 2) undistorted pixels of the 12 ray keypoints
+    (``skeleton.RAY_SITE_NAMES``) and ray_conf (N, 12) their confidences; K (N, 3, 3) or (3, 3);
+    T_hat_c2w (N, 4, 4) or (4, 4) the scale-corrected camera-to-world.  No ground-truth pose enters.
+    """
+    from .rays import ray_displacements, split_ray_obs
+
+    n = sim.body_pos.shape[0]
+    feature = np.asarray(feature, np.float64).reshape(n, -1)
+    if feature.shape[1] != spec.FEATURE_DIM:
+        raise ValueError(f"student_obs: feature has {feature.shape[1]} values, spec declares {spec.FEATURE_DIM}")
+    T = np.broadcast_to(np.asarray(T_hat_c2w, np.float64), (n, 4, 4))
+    Kb = np.broadcast_to(np.asarray(K, np.float64), (n, 3, 3))
+    tau = sim.body_quat[:, 0]
+    R_next = T[:, :3, :3] @ sixd_to_mat(np.asarray(root_rot_next_cam, np.float64).reshape(n, 6))
+    dtau = quat_mul(quat_conj(tau), normalize(mat_to_quat(R_next)))
+    r = ray_displacements(np.asarray(ray_px, np.float64), np.asarray(ray_conf, np.float64), Kb, T,
+                          np.asarray(sim_sites)[:, sk.RAY_SITE_INDEX], tau)
+    rays, rconf = split_ray_obs(r)
+    return np.concatenate([self_obs(sim), feature, quat_to_6d(dtau), rays, rconf], axis=1).astype(np.float32)
 
 
 def check_layout(group: str, obs: np.ndarray) -> None:

@@ -131,6 +131,87 @@ class TeacherConfig:
         return dataclasses.asdict(self)
 
 
+@dataclass
+class AMPConfig:
+    """The student's adversarial motion prior (``training/amp.py``)."""
+
+    hidden: list[int] = field(default_factory=lambda: [512, 256])
+    """Discriminator MLP widths (input: 10 AMP frames of 163)."""
+    lr: float = 1e-4
+    steps: int = 8
+    """Discriminator minibatch steps per iteration."""
+    batch: int = 256
+    """Real and fake windows per discriminator step (each)."""
+    gp_weight: float = 5.0
+    """Gradient penalty on real samples (the issue: 5)."""
+    replay_size: int = 8192
+    """Policy windows kept for the fake half of each batch."""
+    grad_clip: float = 50.0
+
+
+@dataclass
+class StudentRewardConfig:
+    """R = α1 R_pose + α2 R_amp + α3 R_energy, with the power penalty as its own term."""
+
+    alpha_pose: float = 0.5
+    """α1: weight of the imitation terms (``[reward]`` weights, PHC's pos/rot/vel/angvel)."""
+    alpha_amp: float = 0.5
+    """α2: weight of the AMP style reward (task:disc 0.5:0.5, DESIGN.md)."""
+    alpha_energy: float = 1.0
+    """α3: weight of R_energy."""
+    w_energy: float = 2e-5
+    """R_energy = −w_energy · mean over hinges of q̈² (rad/s², control-rate differences)."""
+
+
+@dataclass
+class StudentSettings:
+    """Distillation, PPO phases and the student's inputs."""
+
+    teacher_checkpoint: str = "policies/teacher/checkpoint.pt"
+    """Teacher checkpoint (config inside: its action scale and residual base are read from it)."""
+    encoder: str = "policies/encoder"
+    """Encoder bundle folder (encoder.onnx); copied into the exported student bundle."""
+    distill: bool = True
+    """Distillation loss on (ablation: PPO only = false)."""
+    distill_coef: float = 1.0
+    """Weight of L_distill = mean over hinges of (student target − teacher target)² (rad²)."""
+    ppo: bool = True
+    """PPO on R (ablation: distillation only = false)."""
+    distill_iters: int = 200
+    """Iterations of distillation before the critic warm-up and PPO start (0: PPO from the start)."""
+    beta_decay_iters: int = 100
+    """β (the probability that the teacher's action is executed) decays linearly 1 → 0 over these."""
+    beta_start: float = 1.0
+    explore_in_distill: bool = False
+    """Sample the student's Gaussian while distilling (else it acts with its mean: DAgger)."""
+    guidance: str = "rays"
+    """Global guidance in the observation: "rays" (pixel-as-ray), "none" (rays, confidences and Δτ
+    zeroed: Table 3's no-global-guidance row)."""
+    streams_per_clip: int = 8
+    """Synthetic streams (camera + noise seeds) per clip; episodes draw one at random."""
+    stream_seed: int = 7
+    """Seed of the streams (the encoder's data used 1 and 1001, the benchmark 90210)."""
+    max_streams: int = 2048
+    """Streams kept in memory (least recently used dropped)."""
+    termination_distance: float = 0.5
+    """Early termination distance (m) for the student (the teacher's is env.termination_distance)."""
+
+
+@dataclass
+class StudentConfig:
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    run: RunConfig = field(default_factory=lambda: RunConfig(out_dir="runs/student", total_steps=20_000_000,
+                                                             seed_checkpoint="policies/default/checkpoint.pt"))
+    student: StudentSettings = field(default_factory=StudentSettings)
+    weights: StudentRewardConfig = field(default_factory=StudentRewardConfig)
+    amp: AMPConfig = field(default_factory=AMPConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
 def _merge(dc, data: dict[str, Any], where: str):
     names = {f.name: f for f in dataclasses.fields(dc)}
     for k, v in data.items():
@@ -169,8 +250,9 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
-def load_config(path: str | Path | None = None, overrides: dict | None = None) -> TeacherConfig:
-    cfg = TeacherConfig()
+def load_config(path: str | Path | None = None, overrides: dict | None = None, cls=TeacherConfig):
+    """``cls`` (TeacherConfig or StudentConfig) from TOML, then ``--set`` overrides; unknown keys fail."""
+    cfg = cls()
     if path is not None:
         p = Path(path)
         if not p.is_file():

@@ -3,7 +3,8 @@
 Env contract (shapes for N = ``num_envs``):
 
 - ``reset() -> obs``: (N, 934) float32 teacher observation (self 358 ++ task 576).
-- ``step(actions (N, 69)) -> (obs, reward (N,), done (N,), info)`` where ``info`` has
+- ``step(actions (N, 69)) -> (obs, reward (N,), done (N,), info)`` (``step_targets`` takes absolute PD
+  targets instead: the student's env) where ``info`` has
   ``time_outs`` (N,) bool — episodes cut by the cap or the clip's end, which the algorithm
   bootstraps; ``terminal_obs`` (N, 934) — the observation reached before an auto-reset (valid
   where ``done``); ``terms`` — each weighted reward term (N,); ``episodes`` — a list of finished
@@ -117,16 +118,30 @@ class ImitationEnv:
         """Absolute PD targets for residual actions (what a student distils)."""
         return self.base_targets() + self.scale * np.clip(actions, -1.0, 1.0)
 
+    def reward_terms(self, sim: BodyState, ref: BodyState) -> dict[str, np.ndarray]:
+        """Weighted reward terms (N,) each, after a step (the student's env adds its own)."""
+        return imitation_terms(sim, ref, self.sim.power(), self.reward_cfg)
+
+    def after_step(self, info: dict) -> None:
+        """Hook run after the physics step and before auto-resets (the student's env records AMP frames)."""
+
     def step(self, actions: np.ndarray):
         actions = np.asarray(actions, np.float64)
         if not np.all(np.isfinite(actions)):
             raise FloatingPointError("ImitationEnv.step: policy produced non-finite actions")
-        diverged = self.sim.step(self.targets(actions))
+        return self.step_targets(self.targets(actions))
+
+    def step_targets(self, targets: np.ndarray):
+        """One control step with absolute PD targets (N, 69); returns as :meth:`step`."""
+        targets = np.asarray(targets, np.float64)
+        if not np.all(np.isfinite(targets)):
+            raise FloatingPointError("ImitationEnv.step_targets: non-finite PD targets")
+        diverged = self.sim.step(targets)
         self.frame += 1
         self.steps += 1
         g = self.bank.index(self.clip, self.frame)
         sim, ref = self.sim_state(), self.bank.state(g)
-        terms = imitation_terms(sim, ref, self.sim.power(), self.reward_cfg)
+        terms = self.reward_terms(sim, ref)
         reward = sum(terms.values())
         reward = np.where(diverged, 0.0, reward)
         terminated = (max_body_distance(sim, ref) > self.cfg.termination_distance) | diverged
@@ -134,7 +149,9 @@ class ImitationEnv:
         time_out = ((self.steps >= self.cfg.episode_steps) | clip_end) & ~terminated
         done = terminated | time_out
         self.ret += reward
-        info = {"time_outs": time_out, "terms": terms, "episodes": [], "diverged": int(diverged.sum())}
+        info = {"time_outs": time_out, "terms": terms, "episodes": [], "diverged": int(diverged.sum()),
+                "terminated": terminated}
+        self.after_step(info)
         terminal_obs = None
         if done.any():
             terminal_obs = self.observe()  # before reset: bootstrapping target for time-outs

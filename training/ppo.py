@@ -119,14 +119,20 @@ class Batch:
     values: torch.Tensor
     returns: torch.Tensor
     advantages: torch.Tensor
+    critic_obs: torch.Tensor | None = None
+    mask: torch.Tensor | None = None
 
 
 class RolloutStorage:
-    """Typed per-step transitions for T steps × N envs."""
+    """Typed per-step transitions for T steps × N envs.  ``critic_obs_dim``: also store the
+    asymmetric critic's observation; ``mask`` (always stored, 1 by default) marks the steps whose
+    action the policy itself chose (the surrogate averages over those only)."""
 
-    def __init__(self, T: int, N: int, obs_dim: int, act_dim: int):
+    def __init__(self, T: int, N: int, obs_dim: int, act_dim: int, critic_obs_dim: int | None = None):
         self.T, self.N = T, N
         self.obs = torch.zeros(T, N, obs_dim)
+        self.critic_obs = torch.zeros(T, N, critic_obs_dim) if critic_obs_dim else None
+        self.mask = torch.ones(T, N)
         self.actions = torch.zeros(T, N, act_dim)
         self.logp = torch.zeros(T, N)
         self.values = torch.zeros(T, N)
@@ -136,10 +142,15 @@ class RolloutStorage:
         self.advantages = torch.zeros(T, N)
         self.t = 0
 
-    def add(self, obs, actions, logp, values, rewards, dones) -> None:
+    def add(self, obs, actions, logp, values, rewards, dones, critic_obs=None, mask=None) -> None:
         if self.t >= self.T:
             raise IndexError("RolloutStorage is full; call clear() after the update")
+        if (critic_obs is None) != (self.critic_obs is None):
+            raise ValueError("RolloutStorage.add: critic_obs must be given exactly when the storage was built with critic_obs_dim")
         self.obs[self.t] = obs
+        if critic_obs is not None:
+            self.critic_obs[self.t] = critic_obs
+        self.mask[self.t] = 1.0 if mask is None else mask.float()
         self.actions[self.t] = actions
         self.logp[self.t] = logp
         self.values[self.t] = values
@@ -171,45 +182,51 @@ def compute_gae(rewards, values, dones, last_value, gamma: float, lam: float):
 
 class PPO:
     def __init__(self, model: ActorCritic, cfg: PPOConfig, num_envs: int, obs_dim: int, act_dim: int,
-                 ddp_model: nn.Module | None = None):
+                 ddp_model: nn.Module | None = None, critic_obs_dim: int | None = None):
         self.model = model
         self.train_model = ddp_model if ddp_model is not None else model
         self.cfg = cfg
         self.lr = cfg.lr
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-        self.storage = RolloutStorage(cfg.horizon, num_envs, obs_dim, act_dim)
+        self.storage = RolloutStorage(cfg.horizon, num_envs, obs_dim, act_dim, critic_obs_dim)
 
     # -- rollout
     @torch.no_grad()
-    def act(self, obs: torch.Tensor):
+    def act(self, obs: torch.Tensor, critic_obs: torch.Tensor | None = None):
         mean = self.model.act_mean(obs)
         std = torch.exp(self.model.log_std)
         dist_ = torch.distributions.Normal(mean, std)
         a = dist_.sample()
-        return a, dist_.log_prob(a).sum(-1), self.model.value(obs)
+        return a, dist_.log_prob(a).sum(-1), self.model.value(obs, critic_obs)
 
     @torch.no_grad()
-    def process_env_step(self, obs, actions, logp, values, rewards, dones, time_outs, terminal_obs) -> None:
+    def process_env_step(self, obs, actions, logp, values, rewards, dones, time_outs, terminal_obs,
+                         critic_obs=None, terminal_critic_obs=None, mask=None) -> None:
         rewards = rewards.clone()
         if time_outs.any():
-            v_T = self.model.value(terminal_obs[time_outs])
+            tc = terminal_critic_obs[time_outs] if terminal_critic_obs is not None else None
+            v_T = self.model.value(terminal_obs[time_outs], tc)
             rewards[time_outs] += self.cfg.gamma * v_T
-        self.storage.add(obs, actions, logp, values, rewards, dones.float())
+        self.storage.add(obs, actions, logp, values, rewards, dones.float(), critic_obs, mask)
 
     @torch.no_grad()
-    def compute_returns(self, last_obs: torch.Tensor) -> None:
+    def compute_returns(self, last_obs: torch.Tensor, last_critic_obs: torch.Tensor | None = None) -> None:
         s = self.storage
-        last_v = self.model.value(last_obs)
+        last_v = self.model.value(last_obs, last_critic_obs)
         s.returns, s.advantages = compute_gae(s.rewards, s.values, s.dones, last_v, self.cfg.gamma, self.cfg.lam)
 
     # -- learning
-    def update(self, generator: torch.Generator | None = None, policy_frozen: bool = False) -> dict[str, float]:
-        """PPO epochs over the stored rollout. ``policy_frozen``: critic-only (warm-up)."""
+    def update(self, generator: torch.Generator | None = None, policy_frozen: bool = False,
+               surrogate: bool = True, aux_loss=None) -> dict[str, float]:
+        """PPO epochs over the stored rollout. ``policy_frozen``: critic-only (warm-up).
+        ``surrogate=False`` drops the policy-gradient term (distillation alone); ``aux_loss(idx, mean)
+        -> (loss, logs)`` adds a term on the minibatch (the student's distillation loss, eq. 6)."""
         s, cfg = self.storage, self.cfg
         self.model.value_norm.update(s.returns.reshape(-1, 1))
         n = s.T * s.N
         flat = Batch(s.obs.reshape(n, -1), s.actions.reshape(n, -1), s.logp.reshape(n), s.values.reshape(n),
-                     s.returns.reshape(n), s.advantages.reshape(n))
+                     s.returns.reshape(n), s.advantages.reshape(n),
+                     s.critic_obs.reshape(n, -1) if s.critic_obs is not None else None, s.mask.reshape(n))
         adv = flat.advantages
         if _dist():
             stats = torch.stack([adv.sum(), (adv * adv).sum(), torch.tensor(float(n))])
@@ -227,7 +244,8 @@ class PPO:
             perm = torch.randperm(n, generator=generator)
             for i in range(cfg.minibatches):
                 idx = perm[i * mb:(i + 1) * mb]
-                logp, v, mean = self.train_model(flat.obs[idx], flat.actions[idx])
+                cobs = flat.critic_obs[idx] if flat.critic_obs is not None else None
+                logp, v, mean = self.train_model(flat.obs[idx], flat.actions[idx], cobs)
                 log_ratio = logp - flat.logp[idx]
                 ratio = torch.exp(log_ratio)
                 with torch.no_grad():
@@ -245,7 +263,8 @@ class PPO:
                             g["lr"] = self.lr
                 a = adv[idx]
                 surr = torch.min(ratio * a, torch.clamp(ratio, 1 - cfg.clip, 1 + cfg.clip) * a)
-                pl = -surr.mean()
+                m = flat.mask[idx]
+                pl = -(surr * m).sum() / torch.clamp(m.sum(), min=1.0)
                 v_old = self.model.norm_value(flat.values[idx])
                 v_clip = v_old + torch.clamp(v - v_old, -cfg.value_clip, cfg.value_clip)
                 ret = self.model.norm_value(flat.returns[idx])
@@ -254,7 +273,12 @@ class PPO:
                 if policy_frozen:
                     loss = cfg.value_coef * vl
                 else:
-                    loss = pl + cfg.value_coef * vl + cfg.bounds_coef * bl
+                    loss = (pl if surrogate else 0.0) + cfg.value_coef * vl + cfg.bounds_coef * bl
+                    if aux_loss is not None:
+                        al, alogs = aux_loss(idx, mean)
+                        loss = loss + al
+                        for key, val in alogs.items():
+                            logs[key] = logs.get(key, 0.0) + float(val)
                 self.opt.zero_grad(set_to_none=True)
                 loss.backward()
                 gn = nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)

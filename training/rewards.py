@@ -45,3 +45,9 @@ def imitation_terms(sim: BodyState, ref: BodyState, power: np.ndarray, cfg: Rewa
         "angvel": cfg.w_angvel * np.exp(-cfg.k_angvel * angvel_error_sq(sim, ref)),
         "power": -cfg.w_power * power,
     }
+
+
+def energy_term(hinge_vel_prev: np.ndarray, hinge_vel: np.ndarray, dt: float, w: float) -> np.ndarray:
+    """R_energy = −w · mean over hinges of q̈², q̈ = (q̇_t − q̇_{t−1}) / dt (N,)."""
+    qdd = (np.asarray(hinge_vel) - np.asarray(hinge_vel_prev)) / dt
+    return -w * (qdd * qdd).mean(axis=-1)

@@ -98,9 +98,15 @@ class Curriculum:
         return False
 
 
-class TeacherRunner:
-    def __init__(self, cfg: TeacherConfig, resume: bool = False, bank: ReferenceBank | None = None,
-                 quiet: bool = False):
+class RunnerBase:
+    """What every training runner shares: ranks, seeding, the output folder, the atomic checkpoint,
+    the CSV log, seeding a run from a committed checkpoint, and the SIGTERM-safe ``train`` loop with
+    a progress bar.  Subclasses provide ``iterate() -> row``, ``state_dict()``, ``load_checkpoint()``
+    and keep ``self.steps`` (the budget counter); ``progress_keys`` name the row fields the bar shows."""
+
+    progress_keys: dict[str, str] = {}
+
+    def _setup_base(self, cfg, quiet: bool, threads: int) -> None:
         self.cfg = cfg
         self.quiet = quiet
         self.rank, self.world = 0, 1
@@ -109,47 +115,33 @@ class TeacherRunner:
             dist.init_process_group(backend)
         if dist.is_available() and dist.is_initialized():
             self.rank, self.world = dist.get_rank(), dist.get_world_size()
-        torch.set_num_threads(cfg.ppo.torch_threads)
+        torch.set_num_threads(threads)
         self._seed(cfg.run.seed)
         self.out = resolve(cfg.run.out_dir)
         if self.rank == 0:
             self.out.mkdir(parents=True, exist_ok=True)
-        self.test_names: list[str] = []
-        if bank is None:
-            clips, self.test_names = load_training_clips(cfg)
-            bank = ReferenceBank.from_clips(clips)
-        self.bank = bank
-        self.curriculum = Curriculum(bank, cfg.env.curriculum)
-        self.env = ImitationEnv(bank, cfg.env, cfg.reward, seed=cfg.run.seed + 1000 * self.rank,
-                                clip_ids=self.curriculum.clip_ids())
-        self.obs_dim = obs_spec.TEACHER.size
-        self.model = ActorCritic(self.obs_dim, sk.NUM_HINGES, cfg.ppo)
-        ddp = None
-        if self.world > 1:
-            ddp = torch.nn.parallel.DistributedDataParallel(self.model, find_unused_parameters=True)
-        self.ppo = PPO(self.model, cfg.ppo, cfg.env.num_envs, self.obs_dim, sk.NUM_HINGES, ddp_model=ddp)
-        self.gen = torch.Generator().manual_seed(cfg.run.seed + 17)
         self.iteration = 0
         self.steps = 0
         self.wall = 0.0
-        self.recent: list[tuple[int, bool]] = []
+
+    def _resume(self, resume: bool) -> None:
+        """With ``resume``: load ``<out>/checkpoint.pt``, or first copy ``run.seed_checkpoint`` (and the
+        ``train_log.csv`` beside it) there when the run folder has none."""
+        cfg = self.cfg
         seed = resolve(cfg.run.seed_checkpoint) if cfg.run.seed_checkpoint else None
         if resume and not self.checkpoint_path.is_file() and seed is not None and seed.is_file() and self.rank == 0:
             import shutil
             shutil.copy2(seed, self.checkpoint_path)
             if (seed.parent / "train_log.csv").is_file() and not self.log_path.is_file():
                 shutil.copy2(seed.parent / "train_log.csv", self.log_path)
-            if not quiet:
+            if not self.quiet:
                 print(f"resuming from the committed checkpoint {seed}")
         if resume and dist.is_available() and dist.is_initialized():
             dist.barrier()
         if resume and self.checkpoint_path.is_file():
             self.load_checkpoint()
-        elif resume and self.rank == 0 and not quiet:
+        elif resume and self.rank == 0 and not self.quiet:
             print(f"no checkpoint at {self.checkpoint_path}; starting fresh")
-        self.obs = torch.from_numpy(self.env.reset())
-        if self.iteration == 0:
-            self.model.obs_norm.update(self.obs)
 
     @staticmethod
     def _seed(seed: int) -> None:
@@ -165,6 +157,116 @@ class TeacherRunner:
     def log_path(self) -> Path:
         return self.out / "log.csv"
 
+    def state_dict(self) -> dict:
+        raise NotImplementedError
+
+    def load_checkpoint(self) -> None:
+        raise NotImplementedError
+
+    def iterate(self) -> dict:
+        raise NotImplementedError
+
+    def save_checkpoint(self) -> None:
+        if self.rank != 0:
+            return
+        tmp = self.checkpoint_path.with_suffix(".tmp")
+        torch.save(self.state_dict(), tmp)
+        os.replace(tmp, self.checkpoint_path)
+
+    def _load_checkpoint_file(self) -> dict:
+        ck = torch.load(self.checkpoint_path, map_location="cpu", weights_only=False)
+        if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
+            raise ValueError(f"{self.checkpoint_path}: obs spec v{ck.get('obs_spec_version')} != v{obs_spec.OBS_SPEC_VERSION}")
+        return ck
+
+    def write_log(self, row: dict) -> None:
+        if self.rank != 0:
+            return
+        new = not self.log_path.is_file()
+        with open(self.log_path, "a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(row.keys()), extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+    def train(self) -> dict:
+        """Iterate until the budget, ``max_iters`` or ``max_minutes``; SIGTERM/Ctrl-C stop cleanly
+        with a checkpoint (the run resumes from it with ``--resume``)."""
+        import signal
+        from tqdm import tqdm
+        cfg = self.cfg
+        stop = {"flag": False}
+
+        def _term(signum, frame):  # finish the current iteration, then checkpoint and return
+            stop["flag"] = True
+        old = None
+        try:
+            old = signal.signal(signal.SIGTERM, _term)
+        except ValueError:  # not the main thread
+            pass
+        start = time.monotonic()
+        last_ck = time.monotonic()
+        bar = None
+        if self.rank == 0 and not self.quiet:
+            bar = tqdm(total=cfg.run.total_steps, initial=self.steps, unit="step", unit_scale=True, dynamic_ncols=True)
+        row: dict = {}
+        done_iters = 0
+        try:
+            while self.steps < cfg.run.total_steps:
+                row = self.iterate()
+                done_iters += 1
+                self.write_log(row)
+                if bar is not None:
+                    bar.update(row["steps"] - bar.n)
+                    bar.set_postfix({short: row.get(key) for short, key in self.progress_keys.items()})
+                if time.monotonic() - last_ck > 60 * cfg.run.checkpoint_minutes:
+                    self.save_checkpoint()
+                    last_ck = time.monotonic()
+                if cfg.run.max_iters and done_iters >= cfg.run.max_iters:
+                    break
+                if cfg.run.max_minutes and time.monotonic() - start > 60 * cfg.run.max_minutes:
+                    break
+                if stop["flag"]:
+                    break
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self.save_checkpoint()
+            if bar is not None:
+                bar.close()
+            if old is not None:
+                signal.signal(signal.SIGTERM, old)
+        return row
+
+
+class TeacherRunner(RunnerBase):
+    progress_keys = {"R": "reward/total", "len": "episode/length", "succ": "episode/success", "stage": "stage",
+                     "sps": "steps_per_s"}
+
+    def __init__(self, cfg: TeacherConfig, resume: bool = False, bank: ReferenceBank | None = None,
+                 quiet: bool = False):
+        self._setup_base(cfg, quiet, cfg.ppo.torch_threads)
+        self.test_names: list[str] = []
+        if bank is None:
+            clips, self.test_names = load_training_clips(cfg)
+            bank = ReferenceBank.from_clips(clips)
+        self.bank = bank
+        self.curriculum = Curriculum(bank, cfg.env.curriculum)
+        self.env = ImitationEnv(bank, cfg.env, cfg.reward, seed=cfg.run.seed + 1000 * self.rank,
+                                clip_ids=self.curriculum.clip_ids())
+        self.obs_dim = obs_spec.TEACHER.size
+        self.model = ActorCritic(self.obs_dim, sk.NUM_HINGES, cfg.ppo)
+        ddp = None
+        if self.world > 1:
+            ddp = torch.nn.parallel.DistributedDataParallel(self.model, find_unused_parameters=True)
+        self.ppo = PPO(self.model, cfg.ppo, cfg.env.num_envs, self.obs_dim, sk.NUM_HINGES, ddp_model=ddp)
+        self.gen = torch.Generator().manual_seed(cfg.run.seed + 17)
+        self.recent: list[tuple[int, bool]] = []
+        self._resume(resume)
+        self.obs = torch.from_numpy(self.env.reset())
+        if self.iteration == 0:
+            self.model.obs_norm.update(self.obs)
+
     # --------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
         return {
@@ -177,17 +279,8 @@ class TeacherRunner:
             "config": self.cfg.to_dict(), "obs_spec_version": obs_spec.OBS_SPEC_VERSION,
         }
 
-    def save_checkpoint(self) -> None:
-        if self.rank != 0:
-            return
-        tmp = self.checkpoint_path.with_suffix(".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, self.checkpoint_path)
-
     def load_checkpoint(self) -> None:
-        ck = torch.load(self.checkpoint_path, map_location="cpu", weights_only=False)
-        if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
-            raise ValueError(f"{self.checkpoint_path}: obs spec v{ck.get('obs_spec_version')} != v{obs_spec.OBS_SPEC_VERSION}")
+        ck = self._load_checkpoint_file()
         self.model.load_state_dict(ck["model"])
         self.ppo.opt.load_state_dict(ck["optim"])
         self.ppo.lr = ck.get("lr", self.ppo.lr)
@@ -258,66 +351,6 @@ class TeacherRunner:
         row["sim/diverged"] = diverged
         row.update({k: round(v, 6) for k, v in logs.items()})
         row["mem/max_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-        return row
-
-    def write_log(self, row: dict) -> None:
-        if self.rank != 0:
-            return
-        new = not self.log_path.is_file()
-        with open(self.log_path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row.keys()), extrasaction="ignore")
-            if new:
-                w.writeheader()
-            w.writerow(row)
-
-    def train(self) -> dict:
-        """Iterate until the budget, ``max_iters`` or ``max_minutes``; SIGTERM/Ctrl-C stop cleanly
-        with a checkpoint (the run resumes from it with ``--resume``)."""
-        import signal
-        from tqdm import tqdm
-        cfg = self.cfg
-        stop = {"flag": False}
-
-        def _term(signum, frame):  # finish the current iteration, then checkpoint and return
-            stop["flag"] = True
-        old = None
-        try:
-            old = signal.signal(signal.SIGTERM, _term)
-        except ValueError:  # not the main thread
-            pass
-        start = time.monotonic()
-        last_ck = time.monotonic()
-        bar = None
-        if self.rank == 0 and not self.quiet:
-            bar = tqdm(total=cfg.run.total_steps, initial=self.steps, unit="step", unit_scale=True, dynamic_ncols=True)
-        row: dict = {}
-        done_iters = 0
-        try:
-            while self.steps < cfg.run.total_steps:
-                row = self.iterate()
-                done_iters += 1
-                self.write_log(row)
-                if bar is not None:
-                    bar.update(row["steps"] - bar.n)
-                    bar.set_postfix(R=row["reward/total"], len=row["episode/length"], succ=row["episode/success"],
-                                    stage=row["stage"], sps=row["steps_per_s"])
-                if time.monotonic() - last_ck > 60 * cfg.run.checkpoint_minutes:
-                    self.save_checkpoint()
-                    last_ck = time.monotonic()
-                if cfg.run.max_iters and done_iters >= cfg.run.max_iters:
-                    break
-                if cfg.run.max_minutes and time.monotonic() - start > 60 * cfg.run.max_minutes:
-                    break
-                if stop["flag"]:
-                    break
-        except KeyboardInterrupt:
-            pass
-        finally:
-            self.save_checkpoint()
-            if bar is not None:
-                bar.close()
-            if old is not None:
-                signal.signal(signal.SIGTERM, old)
         return row
 
 

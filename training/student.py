@@ -1,0 +1,300 @@
+"""The visual-to-action student: DAgger distillation from the teacher plus PPO with AMP and energy rewards.
+
+    physhmr train student --config configs/student.toml [--resume] [--export policies/default]
+
+Phases (by iteration; ``[student]`` in the config):
+
+1. *distill* (``distill_iters``): DAgger with a β-mixture — per env and step the teacher's action is
+   executed with probability β (decayed linearly 1 → 0 over ``beta_decay_iters``), else the
+   student's; the loss is on the student's mean target against the teacher's absolute target at the
+   visited states, L_distill = mean over hinges of (offset + scale·μ − target_teacher)² (rad²).  The
+   asymmetric critic (student obs ++ teacher obs, 540 + 934) already learns the return meanwhile.
+2. *warmup* (``ppo.critic_warmup_iters``): the policy frozen, the critic alone updated, the student
+   acting (sampled) as it will under PPO.
+3. *ppo*: L = L_distill + L_ppo (paper eq. 6) on R = α1 R_pose + α2 R_amp + α3 R_energy (+ the
+   power penalty, its own term); the surrogate averages over the steps the student itself chose.
+
+Ablations switch ``student.distill`` / ``student.ppo`` / ``weights.alpha_amp`` / ``student.guidance``
+(``configs/student_ablations/``).  The runner, checkpoint, log and progress bar are the teacher's
+(``training.runner.RunnerBase``).  ``export_student_bundle`` writes ``policies/default`` (encoder.onnx +
+policy.onnx + manifest.json + README.md), the bundle the runtime's ``v2a`` mode loads by default.
+"""
+
+from __future__ import annotations
+
+import argparse
+import random
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physhmr.sim import obs_spec, skeleton as sk
+
+from .config import StudentConfig, load_config, parse_overrides
+from .ppo import PPO, ActorCritic
+from .reference import ReferenceBank
+from .runner import RunnerBase, load_training_clips, resolve
+from .student_env import StudentEnv, Teacher, student_targets
+
+S_DIM = obs_spec.STUDENT.size
+C_DIM = obs_spec.STUDENT.size + obs_spec.TEACHER.size
+OFFSET = torch.from_numpy(sk.ACTION_OFFSET.astype(np.float32))
+SCALE = torch.from_numpy(sk.ACTION_SCALE.astype(np.float32))
+
+
+def beta_at(iteration: int, cfg) -> float:
+    """Probability that the teacher acts: β_start decayed linearly to 0 over ``beta_decay_iters``."""
+    s = cfg.student
+    if not s.distill:
+        return 0.0
+    if s.beta_decay_iters <= 0:
+        return 0.0
+    return float(s.beta_start * max(0.0, 1.0 - iteration / s.beta_decay_iters))
+
+
+def phase_at(iteration: int, cfg) -> str:
+    """"distill" | "warmup" | "ppo" (see the module docstring)."""
+    s = cfg.student
+    if not s.ppo:
+        return "distill"
+    d = s.distill_iters if s.distill else 0
+    if iteration < d:
+        return "distill"
+    if iteration < d + cfg.ppo.critic_warmup_iters:
+        return "warmup"
+    return "ppo"
+
+
+def distill_loss(mean: torch.Tensor, teacher_target: torch.Tensor) -> torch.Tensor:
+    """mean over hinges and samples of (offset + scale · μ − target)² (rad²)."""
+    return ((OFFSET + SCALE * mean - teacher_target) ** 2).mean()
+
+
+def real_amp_windows(bank: ReferenceBank) -> np.ndarray:
+    """Every 10-frame window of the train clips (frame indices into the bank), the AMP's real data."""
+    from .amp import window_indices
+
+    clips = np.concatenate([np.full(n, c) for c, n in enumerate(bank.lengths)])
+    frames = np.concatenate([np.arange(n) for n in bank.lengths])
+    keep = frames >= obs_spec.AMP_WINDOW - 1
+    return window_indices(bank, clips[keep], frames[keep])
+
+
+class StudentRunner(RunnerBase):
+    progress_keys = {"ph": "phase", "β": "beta", "R": "reward/total", "len": "episode/length",
+                     "dist": "distill/rmse_rad", "sps": "steps_per_s"}
+
+    def __init__(self, cfg: StudentConfig, resume: bool = False, clips=None, quiet: bool = False,
+                 teacher: Teacher | None = None, encoder=None):
+        from physhmr.runtime.encoder import CausalEncoder
+
+        from .amp import AMP
+        from .noise_model import NoiseModel
+        from .student_streams import StreamCache
+        from .synthetic import Noise
+
+        self._setup_base(cfg, quiet, cfg.ppo.torch_threads)
+        if self.world > 1:
+            raise ValueError("the student runner is single-process (DDP is the teacher's)")
+        self.test_names: list[str] = []
+        if clips is None:
+            clips, self.test_names = load_training_clips(cfg)
+        self.clips = list(clips)
+        self.bank = ReferenceBank.from_clips(self.clips)
+        self.teacher = teacher or Teacher(resolve(cfg.student.teacher_checkpoint))
+        enc_dir = resolve(cfg.student.encoder)
+        self.encoder = encoder or CausalEncoder(enc_dir)
+        self.encoder_dir = enc_dir
+        self.streams = StreamCache(self.clips, self.encoder, cfg.student.streams_per_clip,
+                                   noise=Noise(model=NoiseModel.load()), max_streams=cfg.student.max_streams,
+                                   seed=cfg.student.stream_seed)
+        self.env = StudentEnv(self.bank, cfg.env, cfg.reward, cfg.student, cfg.weights, self.teacher, self.streams,
+                              seed=cfg.run.seed)
+        n = cfg.env.num_envs
+        self.model = ActorCritic(S_DIM, sk.NUM_HINGES, cfg.ppo, critic_obs_dim=C_DIM)
+        self.ppo = PPO(self.model, cfg.ppo, n, S_DIM, sk.NUM_HINGES, critic_obs_dim=C_DIM)
+        self.amp = None
+        if cfg.weights.alpha_amp > 0:
+            self.amp = AMP(cfg.amp, self.env.real_amp, real_amp_windows(self.bank), seed=cfg.run.seed)
+        self.teacher_targets = torch.zeros(cfg.ppo.horizon, n, sk.NUM_HINGES)
+        self.gen = torch.Generator().manual_seed(cfg.run.seed + 17)
+        self.mix_rng = np.random.default_rng(cfg.run.seed + 99)
+        self.recent: list[bool] = []
+        self._resume(resume)
+        self.obs = self.env.reset()
+        if self.iteration == 0:
+            s, c = self._tensors(self.obs)
+            self.model.obs_norm.update(s)
+            self.model.critic_obs_norm.update(c)
+
+    @staticmethod
+    def _tensors(obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        s = torch.from_numpy(obs["student"])
+        return s, torch.cat([s, torch.from_numpy(obs["teacher"])], dim=1)
+
+    # --------------------------------------------------------------- checkpoints
+    def state_dict(self, slim: bool = False) -> dict:
+        """``slim``: without optimiser states (the committed copy: small, resumable, Adam restarts)."""
+        d = {
+            "model": self.model.state_dict(), "lr": self.ppo.lr,
+            "iteration": self.iteration, "steps": self.steps, "wall": self.wall,
+            "fail_ema": self.env.fail_ema.copy(), "clip_names": list(self.bank.names),
+            "rng": {"numpy_env": self.env.rng.bit_generator.state, "mix": self.mix_rng.bit_generator.state,
+                    "torch": torch.get_rng_state(), "gen": self.gen.get_state(), "python": random.getstate(),
+                    "np_global": np.random.get_state()},
+            "config": self.cfg.to_dict(), "obs_spec_version": obs_spec.OBS_SPEC_VERSION,
+            "teacher": {"checkpoint": str(self.teacher.path), "steps": self.teacher.steps},
+        }
+        if not slim:
+            d["optim"] = self.ppo.opt.state_dict()
+        if self.amp is not None:
+            a = self.amp.state_dict()
+            if slim:
+                a.pop("opt")
+            d["amp"] = a
+        return d
+
+    def save_slim(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        torch.save(self.state_dict(slim=True), tmp)
+        tmp.replace(path)
+        return path
+
+    def load_checkpoint(self) -> None:
+        ck = self._load_checkpoint_file()
+        self.model.load_state_dict(ck["model"])
+        if "optim" in ck:
+            self.ppo.opt.load_state_dict(ck["optim"])
+        self.ppo.lr = ck.get("lr", self.ppo.lr)
+        for g in self.ppo.opt.param_groups:
+            g["lr"] = self.ppo.lr
+        self.iteration, self.steps, self.wall = ck["iteration"], ck["steps"], ck["wall"]
+        old = dict(zip(ck.get("clip_names", []), ck["fail_ema"]))
+        self.env.fail_ema[:] = [old.get(n, 0.5) for n in self.bank.names]
+        if self.amp is not None and "amp" in ck:
+            a = ck["amp"]
+            self.amp.disc.load_state_dict(a["disc"])
+            if "opt" in a:
+                self.amp.opt.load_state_dict(a["opt"])
+            self.amp.gen.set_state(a["gen"])
+        rng = ck["rng"]
+        self.env.rng.bit_generator.state = rng["numpy_env"]
+        self.mix_rng.bit_generator.state = rng["mix"]
+        torch.set_rng_state(rng["torch"])
+        self.gen.set_state(rng["gen"])
+        random.setstate(rng["python"])
+        np.random.set_state(rng["np_global"])
+        if not self.quiet:
+            print(f"resumed {self.checkpoint_path}: iteration {self.iteration}, {self.steps:,} steps")
+
+    # --------------------------------------------------------------- loop
+    def iterate(self) -> dict:
+        cfg = self.cfg
+        it = self.iteration
+        phase = phase_at(it, cfg)
+        beta = beta_at(it, cfg)
+        sample = phase != "distill" or cfg.student.explore_in_distill
+        t0 = time.perf_counter()
+        terms_sum: dict[str, float] = {}
+        eps = []
+        fakes = []
+        teacher_share = 0.0
+        for t in range(cfg.ppo.horizon):
+            s_obs, c_obs = self._tensors(self.obs)
+            a, logp, v = self.ppo.act(s_obs, c_obs)
+            if not sample:
+                with torch.no_grad():
+                    a = self.model.act_mean(s_obs)
+            t_target = self.env.teacher_targets(self.obs)
+            use_teacher = self.mix_rng.random(self.env.n) < beta
+            teacher_share += float(use_teacher.mean())
+            executed = np.where(use_teacher[:, None], t_target, student_targets(a.numpy().astype(np.float64)))
+            obs, rew, done, info = self.env.step_targets(executed)
+            rew = torch.from_numpy(rew)
+            if self.amp is not None:
+                win = torch.from_numpy(info["amp_windows"])
+                r_amp = self.amp.reward(win)
+                rew = rew + cfg.weights.alpha_amp * r_amp
+                terms_sum["amp"] = terms_sum.get("amp", 0.0) + float(cfg.weights.alpha_amp * r_amp.mean())
+                if (~use_teacher).any():
+                    fakes.append(win[torch.from_numpy(~use_teacher)])
+            ts, tc = self._tensors(info["terminal_obs"])
+            self.ppo.process_env_step(s_obs, a, logp, v, rew, torch.from_numpy(done),
+                                      torch.from_numpy(info["time_outs"]), ts, critic_obs=c_obs,
+                                      terminal_critic_obs=tc, mask=torch.from_numpy(~use_teacher))
+            self.teacher_targets[t] = torch.from_numpy(t_target.astype(np.float32))
+            self.obs = obs
+            for k, val in info["terms"].items():
+                terms_sum[k] = terms_sum.get(k, 0.0) + float(val.mean())
+            eps += info["episodes"]
+        last_s, last_c = self._tensors(self.obs)
+        self.ppo.compute_returns(last_s, last_c)
+        t1 = time.perf_counter()
+        st = self.ppo.storage
+        roll_s = st.obs.reshape(-1, S_DIM).clone()
+        roll_c = st.critic_obs.reshape(-1, C_DIM).clone()
+        targets = self.teacher_targets.reshape(-1, sk.NUM_HINGES)
+        coef = cfg.student.distill_coef
+
+        def aux(idx, mean):
+            dl = distill_loss(mean, targets[idx])
+            return coef * dl, {"distill/loss": dl.detach()}
+
+        logs = self.ppo.update(self.gen, policy_frozen=phase == "warmup", surrogate=phase == "ppo",
+                               aux_loss=aux if cfg.student.distill else None)
+        if "distill/loss" in logs:
+            logs["distill/rmse_rad"] = float(np.sqrt(logs["distill/loss"]))
+        else:
+            with torch.no_grad():
+                logs["distill/rmse_rad"] = float(torch.sqrt(distill_loss(self.model.act_mean(roll_s), targets)))
+        if self.amp is not None and fakes:
+            logs.update(self.amp.update(torch.cat(fakes)))
+        self.model.obs_norm.update(roll_s)
+        self.model.critic_obs_norm.update(roll_c)
+        t2 = time.perf_counter()
+        n_steps = cfg.ppo.horizon * cfg.env.num_envs
+        self.iteration += 1
+        self.steps += n_steps
+        self.wall += t2 - t0
+        self.recent = (self.recent + [e.failed for e in eps])[-400:]
+        success = 1.0 - float(np.mean(self.recent)) if self.recent else 0.0
+        H = cfg.ppo.horizon
+        row = {"iteration": self.iteration, "steps": self.steps, "wall_s": round(self.wall, 2), "phase": phase,
+               "beta": round(beta, 4), "teacher_share": round(teacher_share / H, 4),
+               "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
+               "update_s": round(t2 - t1, 3), "streams_built": self.streams.built}
+        total = 0.0
+        for k, val in terms_sum.items():
+            row[f"reward/{k}"] = round(val / H, 5)
+            total += val / H
+        row["reward/total"] = round(total, 5)
+        row["episode/length"] = round(float(np.mean([e.length for e in eps])), 2) if eps else float("nan")
+        row["episode/success"] = round(success, 4)
+        row["episode/count"] = len(eps)
+        row.update({k: round(float(v), 6) for k, v in logs.items()})
+        row["mem/max_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Train the visual-to-action student")
+    ap.add_argument("--config", default=None)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON")
+    args = ap.parse_args(argv)
+    try:
+        overrides = parse_overrides(args.set)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
+    cfg = load_config(args.config, overrides, cls=StudentConfig)
+    StudentRunner(cfg, resume=args.resume).train()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,166 @@
+"""The student's environment: the imitation task on the vectorised ShadowSim, seen through synthetic
+cameras, with absolute PD targets.
+
+Env contract (shapes for N = ``num_envs``), named observation groups as in rsl_rl's distillation:
+
+- ``reset() -> obs`` and ``step_targets(targets (N, 69)) -> (obs, reward (N,), done (N,), info)``
+  with ``obs = {"student": (N, 540), "teacher": (N, 934)}``.  ``student`` is
+  ``sim.observations.student_obs`` (the runtime's own builder) on the episode's synthetic stream
+  (``training/student_streams.py``): no ground-truth pose enters it.  ``teacher`` is the teacher's
+  privileged observation (self ++ the reference at t + 1): the teacher's input and the asymmetric
+  critic's extra input, never the student's.
+- ``info`` as ``ImitationEnv`` plus ``amp_windows`` (N, 10, 163): the last 10 AMP frames of each
+  humanoid after the step (before auto-resets), built by ``sim.observations.amp_frame``.
+- Reference-state initialisation at a random frame of a train-split clip; each episode draws one of
+  the clip's ``streams_per_clip`` streams (camera + noise seed) at random.
+- Reward terms (weighted): ``pos``, ``rot``, ``vel``, ``angvel`` (α1 · PHC's imitation terms),
+  ``power`` (PHC's power penalty, its own weight), ``energy`` (α3 · R_energy); the runner adds ``amp``.
+- ``targets(actions)`` gives the *teacher's* absolute target for its residual actions (base(ref_{t+1})
+  + teacher scale · a, the base and scale read from the teacher's checkpoint); ``student_targets``
+  maps the student's actions (offset + scale · a).
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import numpy as np
+
+from physhmr.sim import obs_spec
+from physhmr.sim import skeleton as sk
+from physhmr.sim.observations import BodyState, amp_frame, student_obs, teacher_obs
+from physhmr.sim.physics_spec import PHYSICS_SPEC
+
+from .amp import bank_amp_frames, window_indices
+from .config import EnvConfig, RewardConfig, StudentRewardConfig, StudentSettings, TeacherConfig, _merge
+from .imitation_env import ImitationEnv
+from .reference import ReferenceBank
+from .rewards import energy_term, imitation_terms
+
+GUIDANCE = ("rays", "none")
+
+
+class Teacher:
+    """The imitation teacher from its training checkpoint (``config`` inside): mean actions on the
+    teacher observation, with the residual base and action multiplier it was trained with."""
+
+    def __init__(self, checkpoint: str | Path):
+        import torch
+
+        from .ppo import ActorCritic
+
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise FileNotFoundError(f"teacher checkpoint not found: {path} (student.teacher_checkpoint)")
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+        for key in ("model", "config"):
+            if key not in ck:
+                raise ValueError(f"teacher checkpoint {path}: lacks {key!r}")
+        if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
+            raise ValueError(f"teacher checkpoint {path}: obs spec v{ck.get('obs_spec_version')}, "
+                             f"this build is v{obs_spec.OBS_SPEC_VERSION}")
+        self.cfg = _merge(TeacherConfig(), ck["config"], f"{path}:config")
+        if self.cfg.env.residual_base not in ("ref", "pd_ff"):
+            raise ValueError(f"teacher checkpoint {path}: env.residual_base {self.cfg.env.residual_base!r}")
+        self.model = ActorCritic(obs_spec.TEACHER.size, sk.NUM_HINGES, self.cfg.ppo)
+        self.model.load_state_dict(ck["model"])
+        self.model.eval()
+        self.path = path
+        self.steps = int(ck.get("steps", 0))
+        self.residual_base = self.cfg.env.residual_base
+        self.multiplier = float(self.cfg.env.action_scale)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            return self.model.act_mean(torch.as_tensor(np.asarray(obs, np.float32))).numpy().astype(np.float64)
+
+
+def student_targets(actions: np.ndarray) -> np.ndarray:
+    """Absolute PD targets of student actions: offset + scale · clip(a, −1, 1)."""
+    return sk.ACTION_OFFSET + sk.ACTION_SCALE * np.clip(actions, -1.0, 1.0)
+
+
+class StudentEnv(ImitationEnv):
+    def __init__(self, bank: ReferenceBank, cfg: EnvConfig, reward: RewardConfig, student: StudentSettings,
+                 weights: StudentRewardConfig, teacher: Teacher, streams, seed: int = 0,
+                 clip_ids: np.ndarray | None = None, real_amp: np.ndarray | None = None):
+        if student.guidance not in GUIDANCE:
+            raise ValueError(f"student.guidance must be one of {GUIDANCE}, got {student.guidance!r}")
+        if len(streams.clips) != bank.num_clips:
+            raise ValueError(f"StudentEnv: {len(streams.clips)} stream clips for {bank.num_clips} reference clips")
+        cfg = copy.deepcopy(cfg)
+        cfg.residual_base = teacher.residual_base  # the teacher's targets use its own base and scale
+        cfg.action_scale = teacher.multiplier
+        cfg.termination_distance = student.termination_distance
+        super().__init__(bank, cfg, reward, seed=seed, clip_ids=clip_ids)
+        self.student_cfg = student
+        self.weights = weights
+        self.teacher = teacher
+        self.streams = streams
+        self.stream: list = [None] * self.n
+        self.prev_vel = np.zeros((self.n, sk.NUM_HINGES))
+        self.real_amp = bank_amp_frames(bank) if real_amp is None else real_amp
+        self.amp_hist = np.zeros((self.n, obs_spec.AMP_WINDOW, obs_spec.AMP_FRAME.size), np.float32)
+        self.dt = PHYSICS_SPEC.control_dt
+
+    # ------------------------------------------------------------------ reset
+    def _reset_envs(self, ids: np.ndarray) -> None:
+        if len(ids) == 0:
+            return
+        super()._reset_envs(ids)
+        ks = self.rng.integers(0, self.student_cfg.streams_per_clip, len(ids))
+        for i, k in zip(ids, ks):
+            self.stream[i] = self.streams.get(int(self.clip[i]), int(k))
+        self.prev_vel[ids] = self.sim.hinge_vel[ids]
+        self.amp_hist[ids] = self.real_amp[window_indices(self.bank, self.clip[ids], self.frame[ids])]
+
+    # ------------------------------------------------------------------ observations
+    def stream_inputs(self):
+        """Per env the stream's inputs at the current tick: feature, τ̄_{t+1}, ray px, conf, K, T̂."""
+        n = self.n
+        feat = np.empty((n, obs_spec.FEATURE_DIM), np.float32)
+        rrn = np.empty((n, 6))
+        px = np.empty((n, sk.RAY_SITE_INDEX.size, 2))
+        conf = np.empty((n, sk.RAY_SITE_INDEX.size))
+        K = np.empty((n, 3, 3))
+        T = np.empty((n, 4, 4))
+        for i, so in enumerate(self.stream):
+            t = min(int(self.frame[i]), len(so.feature) - 1)
+            feat[i], rrn[i], px[i], conf[i] = so.feature[t], so.root_rot_next_cam[t], so.ray_px[t], so.ray_conf[t]
+            K[i], T[i] = so.K, so.T_hat_c2w
+        return feat, rrn, px, conf, K, T
+
+    def observe(self) -> dict[str, np.ndarray]:
+        sim = self.sim_state()
+        feat, rrn, px, conf, K, T = self.stream_inputs()
+        s = student_obs(sim, self.sim.site_pos, feat, rrn, px, conf, K, T)
+        if self.student_cfg.guidance == "none":
+            sl = obs_spec.STUDENT.slices()
+            s[:, sl["rays"]] = 0.0
+            s[:, sl["ray_conf"]] = 0.0
+        return {"student": s, "teacher": teacher_obs(sim, self.bank.state(self.next_ref_index()))}
+
+    def teacher_targets(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The teacher's absolute target at the current state (what the student distils)."""
+        return self.targets(self.teacher.act(obs["teacher"]))
+
+    # ------------------------------------------------------------------ rewards
+    def reward_terms(self, sim: BodyState, ref: BodyState) -> dict[str, np.ndarray]:
+        w = self.weights
+        terms = imitation_terms(sim, ref, self.sim.power(), self.reward_cfg)
+        out = {k: (w.alpha_pose * v if k != "power" else v) for k, v in terms.items()}
+        vel = self.sim.hinge_vel
+        out["energy"] = np.nan_to_num(w.alpha_energy * energy_term(self.prev_vel, vel, self.dt, w.w_energy),
+                                      nan=0.0, neginf=-1.0)
+        self.prev_vel = vel.copy()
+        return out
+
+    def after_step(self, info: dict) -> None:
+        s = self.sim
+        f = amp_frame(s.body_pos, s.body_quat, s.body_vel, s.body_angvel, s.hinge_pos, s.hinge_vel)
+        self.amp_hist = np.roll(self.amp_hist, -1, axis=1)
+        self.amp_hist[:, -1] = f
+        info["amp_windows"] = self.amp_hist.copy()

@@ -1,0 +1,114 @@
+"""What the student sees of a training clip: one synthetic stream per (clip, camera, noise seed), run once
+through the runtime's estimators and the causal encoder, and cached as per-frame observation inputs.
+
+``build_stream_obs`` makes the stream (``training.synthetic.make_stream``: virtual camera, fitted
+BlazePose noise, the static-camera estimate, frame drops, a 1-2 tick delay), steps the exported
+encoder over the frames the runtime would have received (``CausalEncoder.run_sequence``; a test
+proves it equals stepping the encoder frame by frame as the pipeline does) and lays out, per clip
+frame t (the simulation tick), what ``sim.observations.student_obs`` needs at that tick:
+
+- the encoder's F_t and τ̄_{t+1} (camera frame) of the newest received frame <= t - delay (held over
+  drops, as the runtime holds the last estimate);
+- the 12 ray keypoints and confidences of the newest received frame <= t - delay that had a person
+  (the runtime never feeds the student a frame without one: it hands over to the standing teacher);
+- the runtime's K (the 60° FOV guess) and the estimated T̂_c2w.
+
+No ground truth enters: the targets of the stream are never read here.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from physhmr.sim import skeleton as sk
+
+from .synthetic import CameraDistribution, Noise, make_stream
+
+
+@dataclass
+class StreamObs:
+    """Per-frame student inputs of one stream (T = the clip's frames)."""
+
+    key: tuple
+    feature: np.ndarray  # (T, 128) float32
+    root_rot_next_cam: np.ndarray  # (T, 6)
+    ray_px: np.ndarray  # (T, 12, 2)
+    ray_conf: np.ndarray  # (T, 12)
+    K: np.ndarray  # (3, 3)
+    T_hat_c2w: np.ndarray  # (4, 4)
+    delay: int
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.feature, self.root_rot_next_cam, self.ray_px, self.ray_conf))
+
+
+def stream_seed(clip_name: str, camera: int, noise_seed: int) -> list[int]:
+    """Seed of the stream of ``clip_name`` (stable across library orderings)."""
+    return [zlib.crc32(clip_name.encode()), int(camera), int(noise_seed)]
+
+
+def newest_at_or_before(ok: np.ndarray, delay: int) -> np.ndarray:
+    """(T,) index of the newest frame j <= t - delay with ok[j] (0 where there is none yet)."""
+    T = len(ok)
+    idx = np.where(ok, np.arange(T), -1)
+    idx = np.maximum.accumulate(idx)
+    src = np.clip(np.arange(T) - delay, 0, T - 1)
+    return np.maximum(idx[src], 0)
+
+
+def build_stream_obs(clip, key: tuple, encoder, cams: CameraDistribution | None = None,
+                     noise: Noise | None = None) -> StreamObs:
+    """Stream ``key`` = (camera, noise seed) of ``clip`` through the encoder (see the module docstring)."""
+    rng = np.random.default_rng(stream_seed(clip.name, *key))
+    st = make_stream(clip, rng, cams=cams, noise=noise)
+    x = st.encoder_inputs()
+    rows = np.nonzero(st.received)[0]
+    enc = encoder.run_sequence(x[rows])
+    pos = np.cumsum(st.received) - 1  # row of each received frame in the encoder's sequence
+    j = newest_at_or_before(st.received, st.delay)
+    jf = newest_at_or_before(st.received & st.found, st.delay)
+    px = st.landmarks_px[:, sk.RAY_SITE_BLAZEPOSE]
+    conf = st.confidence[:, sk.RAY_SITE_BLAZEPOSE]
+    ray_conf = conf[jf].astype(np.float32)
+    ray_conf[~(st.received & st.found)[jf]] = 0.0  # no person seen yet
+    return StreamObs(key=(clip.name,) + tuple(key), feature=np.asarray(enc["feature"][pos[j]], np.float32),
+                     root_rot_next_cam=np.asarray(enc["root_rot_next"][pos[j]], np.float32),
+                     ray_px=px[jf].astype(np.float32), ray_conf=ray_conf,
+                     K=np.asarray(st.K, np.float64), T_hat_c2w=np.asarray(st.T_hat_c2w, np.float64), delay=st.delay)
+
+
+class StreamCache:
+    """Streams per (clip, camera, noise seed), built on first use and kept (least recently used out
+    beyond ``max_streams``)."""
+
+    def __init__(self, clips, encoder, streams_per_clip: int, noise: Noise | None = None,
+                 cams: CameraDistribution | None = None, max_streams: int = 2048, seed: int = 0):
+        if streams_per_clip < 1:
+            raise ValueError(f"student.streams_per_clip must be >= 1, got {streams_per_clip}")
+        self.clips = list(clips)
+        self.encoder = encoder
+        self.k = streams_per_clip
+        self.noise = noise
+        self.cams = cams
+        self.max = max_streams
+        self.seed = seed
+        self.cache: OrderedDict[tuple, StreamObs] = OrderedDict()
+        self.built = 0
+
+    def get(self, clip: int, k: int) -> StreamObs:
+        key = (int(clip), int(k))
+        hit = self.cache.get(key)
+        if hit is not None:
+            self.cache.move_to_end(key)
+            return hit
+        so = build_stream_obs(self.clips[clip], (k, self.seed), self.encoder, self.cams, self.noise)
+        self.built += 1
+        self.cache[key] = so
+        while len(self.cache) > self.max:
+            self.cache.popitem(last=False)
+        return so
