@@ -109,6 +109,30 @@ def _eval_teacher(args) -> int:
     return 0
 
 
+def _train_student(args) -> int:
+    from .config import StudentConfig, load_config
+    from .student import StudentRunner, export_from_runner
+    cfg = load_config(args.config, _overrides(args.set), cls=StudentConfig)
+    runner = StudentRunner(cfg, resume=args.resume)
+    row = runner.train()
+    print(f"checkpoint: {runner.checkpoint_path}\nlog: {runner.log_path}")
+    if row:
+        print(f"last iteration {row['iteration']} ({row['phase']}): reward {row['reward/total']}, "
+              f"distill rmse {row['distill/rmse_rad']} rad, success {row['episode/success']}, {row['steps']:,} steps")
+    if args.export:
+        folder = export_from_runner(runner, args.export)
+        print(f"exported {folder}")
+    return 0
+
+
+def _export_student(args) -> int:
+    from .student import export_from_checkpoint
+    folder = export_from_checkpoint(Path(args.run) / "checkpoint.pt", args.out,
+                                    json.loads(Path(args.metrics).read_text()) if args.metrics else None)
+    print(f"exported {folder}")
+    return 0
+
+
 def _plot(args) -> int:
     from .plots import plot_training_log
     out = plot_training_log(args.log, args.out)
@@ -126,6 +150,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--export", default=None, metavar="DIR", help="export the bundle here when done")
     t.set_defaults(func=_train_teacher)
 
+    t = ts.add_parser("student", help="visual-to-action student: DAgger distillation + PPO/AMP (resumable)")
+    t.add_argument("--config", default=None, help="TOML config (e.g. configs/student.toml)")
+    t.add_argument("--resume", action="store_true", help="continue from <out_dir>/checkpoint.pt (or run.seed_checkpoint)")
+    t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON", help="override a config field")
+    t.add_argument("--export", default=None, metavar="DIR", help="export the bundle here when done (e.g. policies/default)")
+    t.set_defaults(func=_train_student)
+
     from physhmr.runtime.cli import command_group
     es = command_group(sub, "export", "export trained policies as bundles, runs as BVH / SMPL")
     e = es.add_parser("teacher", help="checkpoint -> ONNX bundle")
@@ -133,6 +164,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--out", default=str(REPO_ROOT / "policies" / "teacher"))
     e.add_argument("--metrics", default=None, help="summary.json from `physhmr eval teacher` to embed")
     e.set_defaults(func=_export_teacher)
+    e = es.add_parser("student", help="student checkpoint -> bundle (encoder + policy + manifest)")
+    e.add_argument("--run", default="runs/student", help="run folder with checkpoint.pt")
+    e.add_argument("--out", default=str(REPO_ROOT / "policies" / "default"))
+    e.add_argument("--metrics", default=None, help="JSON of metrics to embed in the manifest")
+    e.set_defaults(func=_export_student)
 
     ev = sub.add_parser("eval", help="evaluate policies")
     vs = ev.add_subparsers(dest="eval_what", required=True, metavar="WHAT")

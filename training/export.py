@@ -99,3 +99,61 @@ def onnx_parity(model, path: str | Path, obs_dim: int, n: int = 64, seed: int = 
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     got = sess.run(None, {"obs": x})[0]
     return float(np.abs(got - want).max())
+
+
+STUDENT_README = """# policies/default — the visual-to-action student (V2A)
+
+- `encoder.onnx`: the causal encoder (a copy of `policies/encoder/encoder.onnx`, hash in the
+  manifest) that turns BlazePose keypoint streams into F_t and τ̄_{t+1}.
+- `policy.onnx`: the student (kind `student`, absolute actions: target = offset + scale·a; input the
+  540-value `student` observation group: self obs, F_t, Δτ, 12 pixel-as-ray displacements and their
+  confidences; normaliser inside the graph).  The runtime's `v2a` mode (and `auto`) loads this folder
+  by default.
+- `manifest.json`: the contract (spec versions, joint order, action mapping, file hashes) plus the
+  training config, reward weights, steps, the teacher it was distilled from and metrics.
+- `checkpoint.pt`: a slim resumable checkpoint (weights, normalisers, discriminator, counters, RNG; no
+  optimiser state): `physhmr train student --config configs/student.toml --resume` continues from it.
+  `train_log.csv`: the run's log.
+
+**Licence of the weights:** trained on the Bandai-Namco-Research-Motiondataset (CC BY-NC 4.0,
+Kobayashi et al. 2023), by distillation from a teacher trained on it: the weights inherit its
+**non-commercial** restriction and its attribution requirement.  The code of physhmr is Apache-2.0;
+these weights are not.  See docs/student.md for what this student reaches and what limits it.
+"""
+
+
+def export_student_bundle(model, folder: str | Path, cfg, steps: int, encoder_dir: str | Path,
+                          metrics: dict | None = None, teacher: dict | None = None,
+                          train_clips: list[str] | None = None) -> Path:
+    """Write the student bundle (encoder.onnx + policy.onnx + manifest.json + README.md) to ``folder``."""
+    import shutil
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    enc = Path(encoder_dir)
+    enc_onnx = enc / "encoder.onnx" if enc.is_dir() else enc
+    if not enc_onnx.is_file():
+        raise FileNotFoundError(f"encoder model not found: {enc_onnx} (student.encoder)")
+    if enc_onnx.resolve() != (folder / "encoder.onnx").resolve():
+        shutil.copy2(enc_onnx, folder / "encoder.onnx")
+    enc_manifest = {}
+    if (enc_onnx.parent / "manifest.json").is_file():
+        enc_manifest = json.loads((enc_onnx.parent / "manifest.json").read_text())
+    meta = contract("student", "absolute", "student", 1.0, "none")
+    export_onnx(model, folder / "policy.onnx", obs_spec.STUDENT.size, meta)
+    extra = {
+        "inputs_detail": {"student": obs_spec.STUDENT.to_dict()},
+        "reward": {"imitation": dict(vars(cfg.reward)), "weights": dict(vars(cfg.weights)),
+                   "amp": dict(vars(cfg.amp))},
+        "training": {"steps": int(steps), "algorithm": "DAgger distillation + PPO (AMP, energy)",
+                     "config": cfg.to_dict(), "train_clips": len(train_clips) if train_clips is not None else None,
+                     "teacher": teacher or {}},
+        "encoder": {"source": str(enc_onnx), "training_steps": enc_manifest.get("training", {}).get("steps"),
+                    "metrics": enc_manifest.get("metrics", {})},
+        "data": DATA_LICENCE,
+        "metrics": metrics or {},
+    }
+    write_manifest(folder, "student", "absolute", {"policy": "policy.onnx", "encoder": "encoder.onnx"},
+                   {"policy": ["student"], "encoder": ["encoder_input_v1"]}, extra=extra)
+    (folder / "README.md").write_text(STUDENT_README)
+    return folder

@@ -254,7 +254,7 @@ class PPO:
                         t_kl = torch.tensor([kl])
                         dist.all_reduce(t_kl)
                         kl = float(t_kl) / dist.get_world_size()
-                    if cfg.desired_kl > 0 and not policy_frozen:
+                    if cfg.desired_kl > 0 and not policy_frozen and surrogate:
                         if kl > 2.0 * cfg.desired_kl:
                             self.lr = max(cfg.lr_min, self.lr / 1.5)
                         elif kl < 0.5 * cfg.desired_kl:

@@ -207,9 +207,10 @@ class StudentRunner(RunnerBase):
         for t in range(cfg.ppo.horizon):
             s_obs, c_obs = self._tensors(self.obs)
             a, logp, v = self.ppo.act(s_obs, c_obs)
-            if not sample:
+            if not sample:  # DAgger: the student acts with its mean (logp kept consistent with it)
                 with torch.no_grad():
                     a = self.model.act_mean(s_obs)
+                    logp = torch.distributions.Normal(a, torch.exp(self.model.log_std)).log_prob(a).sum(-1)
             t_target = self.env.teacher_targets(self.obs)
             use_teacher = self.mix_rng.random(self.env.n) < beta
             teacher_share += float(use_teacher.mean())
@@ -279,6 +280,52 @@ class StudentRunner(RunnerBase):
         row.update({k: round(float(v), 6) for k, v in logs.items()})
         row["mem/max_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
         return row
+
+
+def slim_checkpoint(ck: dict) -> dict:
+    """A checkpoint without optimiser states (what is committed beside the bundle)."""
+    ck = dict(ck)
+    ck.pop("optim", None)
+    if "amp" in ck:
+        ck["amp"] = {k: v for k, v in ck["amp"].items() if k != "opt"}
+    return ck
+
+
+def _write_bundle(model, folder, cfg, ck: dict, log_path: Path | None, metrics: dict | None) -> Path:
+    from .export import export_student_bundle, onnx_parity
+
+    folder = export_student_bundle(model, folder, cfg, ck["steps"], resolve(cfg.student.encoder), metrics=metrics,
+                                   teacher=ck.get("teacher"), train_clips=ck.get("clip_names"))
+    err = onnx_parity(model, folder / "policy.onnx", S_DIM)
+    if err > 1e-4:
+        raise RuntimeError(f"exported {folder / 'policy.onnx'} differs from torch by {err:.2e}")
+    torch.save(slim_checkpoint(ck), folder / "checkpoint.pt")
+    if log_path is not None and Path(log_path).is_file():
+        import shutil
+        shutil.copy2(log_path, folder / "train_log.csv")
+    return folder
+
+
+def export_from_runner(runner: StudentRunner, folder: str | Path, metrics: dict | None = None) -> Path:
+    """Bundle + slim checkpoint + log of a live runner into ``folder`` (e.g. policies/default)."""
+    return _write_bundle(runner.model, folder, runner.cfg, runner.state_dict(), runner.log_path, metrics)
+
+
+def export_from_checkpoint(checkpoint: str | Path, folder: str | Path, metrics: dict | None = None) -> Path:
+    """Bundle + slim checkpoint (+ the log beside the checkpoint) from a run's checkpoint.pt."""
+    from .config import _merge
+
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"student checkpoint not found: {path}")
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
+        raise ValueError(f"{path}: obs spec v{ck.get('obs_spec_version')} != v{obs_spec.OBS_SPEC_VERSION}")
+    cfg = _merge(StudentConfig(), ck["config"], f"{path}:config")
+    model = ActorCritic(S_DIM, sk.NUM_HINGES, cfg.ppo, critic_obs_dim=C_DIM)
+    model.load_state_dict(ck["model"])
+    log = path.parent / "log.csv"
+    return _write_bundle(model, folder, cfg, ck, log if log.is_file() else path.parent / "train_log.csv", metrics)
 
 
 def main(argv=None) -> int:

@@ -29,6 +29,10 @@ from physhmr.sim import skeleton as sk
 from .synthetic import CameraDistribution, Noise, make_stream
 
 
+MAX_CAMERA_TRIES = 5
+"""Camera draws tried per stream when the runtime's static-camera estimate fails on a view."""
+
+
 @dataclass
 class StreamObs:
     """Per-frame student inputs of one stream (T = the clip's frames)."""
@@ -63,9 +67,20 @@ def newest_at_or_before(ok: np.ndarray, delay: int) -> np.ndarray:
 
 def build_stream_obs(clip, key: tuple, encoder, cams: CameraDistribution | None = None,
                      noise: Noise | None = None) -> StreamObs:
-    """Stream ``key`` = (camera, noise seed) of ``clip`` through the encoder (see the module docstring)."""
-    rng = np.random.default_rng(stream_seed(clip.name, *key))
-    st = make_stream(clip, rng, cams=cams, noise=noise)
+    """Stream ``key`` = (camera, noise seed) of ``clip`` through the encoder (see the module docstring).
+    Where the runtime's static-camera estimate fails on a drawn view (it would fall back to a default
+    camera), the stream is redrawn from the next seed (``MAX_CAMERA_TRIES``)."""
+    st = None
+    for attempt in range(MAX_CAMERA_TRIES):
+        rng = np.random.default_rng(stream_seed(clip.name, *key) + ([attempt] if attempt else []))
+        try:
+            st = make_stream(clip, rng, cams=cams, noise=noise)
+            break
+        except RuntimeError as exc:  # the static-camera estimate failed on this view: draw another camera
+            last = exc
+    if st is None:
+        raise RuntimeError(f"stream {key} of clip {clip.name!r}: the camera estimate failed {MAX_CAMERA_TRIES} times "
+                           f"({last})")
     x = st.encoder_inputs()
     rows = np.nonzero(st.received)[0]
     enc = encoder.run_sequence(x[rows])

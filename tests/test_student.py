@@ -1,0 +1,376 @@
+"""The visual-to-action student: shared observation builder, stream cache, env, DAgger/PPO runner, AMP,
+energy, export and the runtime's default bundle."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from physhmr.sim import obs_spec, procedural
+from physhmr.sim import rotations as rot
+from physhmr.sim import skeleton as sk
+from physhmr.sim.observations import BodyState, self_obs, student_obs
+from physhmr.sim.rays import ray_displacements, split_ray_obs
+from physhmr.training.config import PPOConfig, StudentConfig, TeacherConfig, load_config
+
+REPO = Path(__file__).resolve().parent.parent
+ENCODER = REPO / "policies" / "encoder"
+needs_encoder = pytest.mark.skipif(not (ENCODER / "encoder.onnx").is_file(), reason="policies/encoder not present")
+
+
+def make_teacher_checkpoint(path: Path, action_scale: float = 0.2, base: str = "pd_ff", seed: int = 0) -> Path:
+    from physhmr.training.ppo import ActorCritic
+
+    torch.manual_seed(seed)
+    cfg = TeacherConfig()
+    cfg.env.action_scale = action_scale
+    cfg.env.residual_base = base
+    cfg.ppo.actor_hidden = [16]
+    cfg.ppo.critic_hidden = [16]
+    model = ActorCritic(obs_spec.TEACHER.size, sk.NUM_HINGES, cfg.ppo)
+    with torch.no_grad():
+        model.actor[-1].weight.normal_(0.0, 0.3)  # a teacher whose actions depend on its input
+    torch.save({"model": model.state_dict(), "config": cfg.to_dict(), "obs_spec_version": obs_spec.OBS_SPEC_VERSION,
+                "steps": 1234}, path)
+    return path
+
+
+def tiny_cfg(tmp_path: Path, teacher: Path, **student) -> StudentConfig:
+    over = {"env": {"num_envs": 4, "nthread": 1, "episode_steps": 60},
+            "ppo": {"horizon": 8, "epochs": 2, "minibatches": 2, "lr": 1e-3, "actor_hidden": [64], "critic_hidden": [32],
+                    "critic_warmup_iters": 1},
+            "run": {"out_dir": str(tmp_path / "run"), "seed_checkpoint": ""},
+            "student": {"teacher_checkpoint": str(teacher), "encoder": str(ENCODER), "distill_iters": 2,
+                        "beta_decay_iters": 2, "streams_per_clip": 2, **student},
+            "amp": {"hidden": [32], "steps": 2, "batch": 32, "replay_size": 256}}
+    return load_config(None, over, cls=StudentConfig)
+
+
+def clips():
+    return [procedural.walk(3.0), procedural.wave(3.0)]
+
+
+# ----------------------------------------------------------------------------- observation
+
+
+def test_student_obs_layout_and_parts():
+    rng = np.random.default_rng(0)
+    n = 3
+    q = rot.normalize(rng.normal(size=(n, 24, 4)))
+    s = BodyState(rng.normal(size=(n, 24, 3)), q, rng.normal(size=(n, 24, 3)), rng.normal(size=(n, 24, 3)))
+    sites = rng.normal(size=(n, len(sk.SITE_NAMES), 3)) + np.array([0, 0, 1.0])
+    feat = rng.normal(size=(n, obs_spec.FEATURE_DIM))
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = rot.quat_to_mat(rot.normalize(rng.normal(size=4)))
+    T[:3, 3] = [-3.0, 0.0, 1.2]
+    # tau_bar_{t+1} (camera frame) chosen so that in the world it equals the current root: Δτ = identity
+    R_root = rot.quat_to_mat(q[:, 0])
+    R_cam = T[:3, :3].T @ R_root
+    rrn = np.concatenate([R_cam[..., :, 0], R_cam[..., :, 1]], -1)
+    px = rng.uniform(100, 500, (n, 12, 2))
+    conf = rng.uniform(0, 1, (n, 12))
+    obs = student_obs(s, sites, feat, rrn, px, conf, K, T)
+    assert obs.shape == (n, obs_spec.STUDENT.size) == (n, 540) and obs.dtype == np.float32
+    sl = obs_spec.STUDENT.slices()
+    np.testing.assert_allclose(obs[:, :358], self_obs(s), atol=1e-6)
+    np.testing.assert_allclose(obs[:, sl["feature"]], feat, atol=1e-6)
+    np.testing.assert_allclose(obs[:, sl["delta_root_rot"]], np.tile([1, 0, 0, 0, 1, 0], (n, 1)), atol=1e-5)
+    rays, rc = split_ray_obs(ray_displacements(px, conf, K, T, sites[:, sk.RAY_SITE_INDEX], q[:, 0]))
+    np.testing.assert_allclose(obs[:, sl["rays"]], rays, atol=1e-5)
+    np.testing.assert_allclose(obs[:, sl["ray_conf"]], rc, atol=1e-6)
+    with pytest.raises(ValueError, match="feature has 5 values"):
+        student_obs(s, sites, feat[:, :5], rrn, px, conf, K, T)
+
+
+def test_runtime_fields_are_the_shared_builder():
+    from physhmr.runtime.stages import fixed_camera, student_fields
+
+    rng = np.random.default_rng(1)
+    q = rot.normalize(rng.normal(size=(1, 24, 4)))
+    s = BodyState(rng.normal(size=(1, 24, 3)), q, rng.normal(size=(1, 24, 3)), rng.normal(size=(1, 24, 3)))
+    sites = rng.normal(size=(len(sk.SITE_NAMES), 3))
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    from physhmr.runtime.stages import look_at
+    cam = fixed_camera(K, look_at([-3, 0, 1.2], [0, 0, 1]), (640, 480))
+    pose = SimpleNamespace(landmarks_px=rng.uniform(0, 600, (33, 2)), confidence=rng.uniform(0, 1, 33))
+    feat = rng.normal(size=obs_spec.FEATURE_DIM)
+    rrn = np.array([1.0, 0, 0, 0, 0.8, 0.6])
+    f = student_fields(s, sites, feat, rrn, pose, cam)
+    want = student_obs(s, sites[None], feat[None], rrn[None], pose.landmarks_px[sk.RAY_SITE_BLAZEPOSE][None],
+                       pose.confidence[sk.RAY_SITE_BLAZEPOSE][None], K, cam.T_hat_c2w)[0]
+    got = np.concatenate([f["self"], f["feature"], f["delta_root_rot"], f["rays"], f["ray_conf"]])
+    np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------- streams
+
+
+def test_newest_at_or_before():
+    from physhmr.training.student_streams import newest_at_or_before
+
+    ok = np.array([1, 0, 1, 1, 0, 0, 1], bool)
+    # t - 1 -> newest ok at or before it: t=0 -> 0 (clamped), 1 -> 0, 2 -> 0, 3 -> 2, 4 -> 3, 5 -> 3, 6 -> 3
+    np.testing.assert_array_equal(newest_at_or_before(ok, 1), [0, 0, 0, 2, 3, 3, 3])
+    np.testing.assert_array_equal(newest_at_or_before(ok, 0), [0, 0, 2, 3, 3, 3, 6])
+
+
+@needs_encoder
+def test_stream_cache_equals_the_streaming_encoder():
+    """The cached per-tick encoder outputs equal stepping the encoder frame by frame as the pipeline does."""
+    from physhmr.runtime.encoder import CausalEncoder
+    from physhmr.training.noise_model import NoiseModel
+    from physhmr.training.student_streams import StreamCache, stream_seed
+    from physhmr.training.synthetic import Noise, make_stream
+
+    clip = procedural.walk(3.0)
+    enc = CausalEncoder(ENCODER)
+    noise = Noise(model=NoiseModel.load())
+    cache = StreamCache([clip], enc, 2, noise=noise, seed=5)
+    so = cache.get(0, 1)
+    assert cache.get(0, 1) is so and cache.built == 1
+    st = make_stream(clip, np.random.default_rng(stream_seed(clip.name, 1, 5)), noise=noise)
+    assert not st.received.all() or st.delay > 0  # the test exercises drops or delay
+    stepper = CausalEncoder(ENCODER)
+    per_frame, last, last_found = [], None, None
+    for t in range(clip.num_frames):
+        if st.received[t]:
+            pr = SimpleNamespace(landmarks_px=st.landmarks_px[t], confidence=st.confidence[t], world=st.world[t],
+                                 found=bool(st.found[t]))
+            last = stepper.step(pr, st.K, float(st.dt[t]))
+            if st.found[t]:
+                last_found = t
+        per_frame.append((last, last_found))
+    for t in range(clip.num_frames):
+        out, jf = per_frame[max(0, t - st.delay)]
+        np.testing.assert_allclose(so.feature[t], out.feature, atol=2e-5)
+        np.testing.assert_allclose(so.root_rot_next_cam[t], out.root_rot_next, atol=2e-5)
+        if jf is not None:
+            np.testing.assert_allclose(so.ray_px[t], st.landmarks_px[jf, sk.RAY_SITE_BLAZEPOSE], atol=1e-3)
+            np.testing.assert_allclose(so.ray_conf[t], st.confidence[jf, sk.RAY_SITE_BLAZEPOSE], atol=1e-6)
+    np.testing.assert_allclose(so.T_hat_c2w, st.T_hat_c2w)
+    other = cache.get(0, 0)
+    assert not np.allclose(other.feature, so.feature)  # another camera/noise seed, another stream
+
+
+# ----------------------------------------------------------------------------- teacher + env
+
+
+def test_teacher_scale_and_base_come_from_its_checkpoint(tmp_path):
+    from physhmr.training.student_env import Teacher
+
+    t = Teacher(make_teacher_checkpoint(tmp_path / "t.pt", action_scale=0.35, base="ref"))
+    assert t.multiplier == 0.35 and t.residual_base == "ref" and t.steps == 1234
+    with pytest.raises(FileNotFoundError, match="teacher checkpoint not found"):
+        Teacher(tmp_path / "missing.pt")
+
+
+def _env(tmp_path, **student):
+    from physhmr.runtime.encoder import CausalEncoder
+    from physhmr.training.reference import ReferenceBank
+    from physhmr.training.student_env import StudentEnv, Teacher
+    from physhmr.training.student_streams import StreamCache
+
+    cfg = tiny_cfg(tmp_path, make_teacher_checkpoint(tmp_path / "t.pt", action_scale=0.3, base="pd_ff"), **student)
+    cs = clips()
+    bank = ReferenceBank.from_clips(cs)
+    streams = StreamCache(cs, CausalEncoder(ENCODER), 2, seed=3)
+    env = StudentEnv(bank, cfg.env, cfg.reward, cfg.student, cfg.weights, Teacher(cfg.student.teacher_checkpoint),
+                     streams, seed=0)
+    return env, bank
+
+
+@needs_encoder
+def test_student_env_shapes_targets_and_no_ground_truth(tmp_path):
+    from physhmr.training.student_env import student_targets
+
+    env, bank = _env(tmp_path)
+    obs = env.reset()
+    assert obs["student"].shape == (4, 540) and obs["teacher"].shape == (4, 934)
+    assert np.isfinite(obs["student"]).all() and np.isfinite(obs["teacher"]).all()
+    # the teacher's absolute target = pd_ff base of ref_{t+1} + its own scale (0.3 from its config) * mean
+    a = env.teacher.act(obs["teacher"])
+    g = bank.index(env.clip, env.frame + 1)
+    base = bank.hinges[g] + sk.HINGE_KD / sk.HINGE_KP * bank.dof_vel[g]
+    np.testing.assert_allclose(env.teacher_targets(obs), base + 0.3 * sk.ACTION_SCALE * np.clip(a, -1, 1), atol=1e-9)
+    # the student observation does not read the reference: move it and only the teacher's input changes
+    bank.body_pos += 0.3
+    obs2 = env.observe()
+    np.testing.assert_array_equal(obs2["student"], obs["student"])
+    assert np.abs(obs2["teacher"] - obs["teacher"]).max() > 0.1
+    bank.body_pos -= 0.3
+    for _ in range(5):
+        obs, rew, done, info = env.step_targets(env.teacher_targets(obs))
+        assert np.isfinite(rew).all() and info["amp_windows"].shape == (4, 10, 163)
+        assert set(info["terms"]) == {"pos", "rot", "vel", "angvel", "power", "energy"}
+    np.testing.assert_allclose(student_targets(np.zeros((1, 69)))[0], sk.ACTION_OFFSET)
+    np.testing.assert_allclose(student_targets(np.full((1, 69), 5.0))[0], sk.ACTION_OFFSET + sk.ACTION_SCALE)
+
+
+@needs_encoder
+def test_no_global_guidance_zeroes_the_rays(tmp_path):
+    env, _ = _env(tmp_path, guidance="none")
+    o = env.reset()["student"]
+    sl = obs_spec.STUDENT.slices()
+    assert not o[:, sl["rays"]].any() and not o[:, sl["ray_conf"]].any() and o[:, sl["feature"]].any()
+    with pytest.raises(ValueError, match="student.guidance"):
+        _env(tmp_path, guidance="sideways")
+
+
+# ----------------------------------------------------------------------------- rewards, AMP, PPO
+
+
+def test_energy_term_on_a_known_trajectory():
+    from physhmr.training.rewards import energy_term
+
+    dt = 1 / 30
+    # q̇ rises by 0.1 rad/s per step on every hinge: q̈ = 3 rad/s², mean q̈² = 9 -> R = -w * 9
+    v0 = np.zeros((2, 69))
+    v1 = v0 + 0.1
+    np.testing.assert_allclose(energy_term(v0, v1, dt, 0.5), [-4.5, -4.5])
+    v1[1, :3] = 0.1 + 30 * dt  # three hinges of env 1 accelerate 30 rad/s² more: q̈ = 33 there
+    np.testing.assert_allclose(energy_term(v0, v1, dt, 1.0)[1], -(66 * 9 + 3 * 33.0 ** 2) / 69)
+
+
+def test_amp_discriminator_separates_real_from_noised_windows():
+    from physhmr.training.amp import AMP, bank_amp_frames, style_reward, window_indices
+    from physhmr.training.config import AMPConfig
+    from physhmr.training.reference import ReferenceBank
+    from physhmr.training.student import real_amp_windows
+
+    torch.manual_seed(0)
+    bank = ReferenceBank.from_clips([procedural.walk(4.0), procedural.wave(4.0)])
+    frames = bank_amp_frames(bank)
+    assert frames.shape == (len(bank.hinges), obs_spec.AMP_FRAME.size)
+    wins = real_amp_windows(bank)
+    assert wins.shape[1] == 10 and (np.diff(wins, axis=1) == 1).all()  # consecutive frames of one clip
+    amp = AMP(AMPConfig(hidden=[64], steps=1, batch=64, replay_size=512, lr=1e-3), frames, wins, seed=0)
+    rng = np.random.default_rng(0)
+    real = torch.from_numpy(frames[wins[:256]])
+
+    def fake():
+        return real + torch.from_numpy(rng.normal(0, 0.5, real.shape).astype(np.float32))
+
+    for _ in range(150):
+        logs = amp.update(fake())
+    assert logs["amp/d_real"] > 0.4 and logs["amp/d_fake"] < -0.4, logs
+    assert amp.replay_n == 512
+    r_real, r_fake = amp.reward(real).mean(), amp.reward(fake()).mean()
+    assert r_real > r_fake + 0.3
+    np.testing.assert_allclose(style_reward(torch.tensor([1.0, -1.0, 3.0, 5.0])).numpy(), [1.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(style_reward(torch.tensor([0.0])).numpy(), [0.75])
+    idx = window_indices(bank, np.array([1]), np.array([3]))  # frames before the clip start repeat frame 0
+    np.testing.assert_array_equal(idx[0], bank.starts[1] + np.array([0, 0, 0, 0, 0, 0, 0, 1, 2, 3]))
+
+
+def test_asymmetric_critic_storage_and_masked_surrogate():
+    from physhmr.training.ppo import PPO, ActorCritic
+
+    torch.manual_seed(0)
+    cfg = PPOConfig(horizon=3, epochs=1, minibatches=1, actor_hidden=[8], critic_hidden=[8])
+    m = ActorCritic(5, 2, cfg, critic_obs_dim=7)
+    ppo = PPO(m, cfg, num_envs=2, obs_dim=5, act_dim=2, critic_obs_dim=7)
+    for t in range(3):
+        o, c = torch.randn(2, 5), torch.randn(2, 7)
+        a, logp, v = ppo.act(o, c)
+        assert v.shape == (2,)
+        ppo.process_env_step(o, a, logp, v, torch.ones(2), torch.zeros(2, dtype=torch.bool),
+                             torch.zeros(2, dtype=torch.bool), o, critic_obs=c, terminal_critic_obs=c,
+                             mask=torch.zeros(2, dtype=torch.bool))
+    assert ppo.storage.critic_obs.shape == (3, 2, 7)
+    ppo.compute_returns(torch.randn(2, 5), torch.randn(2, 7))
+    logs = ppo.update()
+    assert logs["loss/policy"] == 0.0  # every step was the teacher's: no surrogate
+    with pytest.raises(ValueError, match="critic_obs"):
+        ppo.storage.add(o, a, logp, v, torch.ones(2), torch.zeros(2))
+
+
+def test_beta_and_phases():
+    from physhmr.training.student import beta_at, phase_at
+
+    cfg = StudentConfig()
+    cfg.student.distill_iters, cfg.student.beta_decay_iters, cfg.ppo.critic_warmup_iters = 10, 4, 3
+    assert [beta_at(i, cfg) for i in range(6)] == [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
+    assert [phase_at(i, cfg) for i in (0, 9, 10, 12, 13)] == ["distill", "distill", "warmup", "warmup", "ppo"]
+    cfg.student.distill = False  # PPO only: no teacher actions, warm-up first
+    assert beta_at(0, cfg) == 0.0 and phase_at(0, cfg) == "warmup" and phase_at(3, cfg) == "ppo"
+    cfg.student.distill, cfg.student.ppo = True, False  # distillation only
+    assert phase_at(500, cfg) == "distill"
+
+
+def test_student_config_rejects_unknown_fields():
+    with pytest.raises(ValueError, match="unknown field 'betta'"):
+        load_config(None, {"student": {"betta": 1}}, cls=StudentConfig)
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "configs" / "student_ablations").glob("*.toml")) + [REPO / "configs" / "student.toml"],
+                         ids=lambda p: p.stem)
+def test_student_configs_load(path):
+    cfg = load_config(path, cls=StudentConfig)
+    assert cfg.student.guidance in ("rays", "none")
+
+
+# ----------------------------------------------------------------------------- runner, export, runtime
+
+
+@needs_encoder
+def test_runner_distils_resumes_exports_and_the_runtime_runs_it(tmp_path, monkeypatch):
+    from physhmr.training.student import StudentRunner, export_from_checkpoint, export_from_runner
+
+    teacher = make_teacher_checkpoint(tmp_path / "t.pt")
+    cfg = tiny_cfg(tmp_path, teacher, distill_iters=12, beta_decay_iters=6)
+    r = StudentRunner(cfg, clips=clips(), quiet=True)
+    from physhmr.training.ppo import ActorCritic
+    from physhmr.training.student import C_DIM, S_DIM, distill_loss
+
+    rows = [r.iterate() for _ in range(12)]
+    assert [row["phase"] for row in rows] == ["distill"] * 12
+    assert rows[0]["beta"] == 1.0 and rows[-1]["beta"] == 0.0 and rows[-1]["teacher_share"] == 0.0
+    assert 0.0 < rows[3]["teacher_share"] < 1.0
+    # the student learned the teacher's targets: on the last rollout it beats an untrained student
+    s_last = r.ppo.storage.obs.reshape(-1, S_DIM)
+    t_last = r.teacher_targets.reshape(-1, sk.NUM_HINGES)
+    fresh = ActorCritic(S_DIM, sk.NUM_HINGES, cfg.ppo, critic_obs_dim=C_DIM)
+    fresh.obs_norm.load_state_dict(r.model.obs_norm.state_dict())
+    with torch.no_grad():
+        trained, untrained = (float(distill_loss(m.act_mean(s_last), t_last)) for m in (r.model, fresh))
+    assert trained < 0.5 * untrained, (trained, untrained)
+    for k in ("reward/pos", "reward/amp", "reward/energy", "reward/power", "amp/d_real", "amp/d_fake"):
+        assert np.isfinite(rows[-1][k]), k
+    row = r.iterate()
+    assert row["phase"] == "warmup"
+    r.save_checkpoint()
+    r2 = StudentRunner(cfg, resume=True, clips=clips(), quiet=True)
+    assert r2.iteration == 13 and r2.steps == r.steps
+    for a, b in zip(r.model.state_dict().values(), r2.model.state_dict().values()):
+        assert torch.equal(a, b)
+    assert r2.iterate()["phase"] == "ppo"
+    # export: the bundle loads, matches torch, carries the contract, and drives the runtime in v2a
+    folder = export_from_runner(r2, tmp_path / "default", metrics={"note": "test"})
+    import json
+    man = json.loads((folder / "manifest.json").read_text())
+    assert man["kind"] == "student" and man["action"]["mode"] == "absolute"
+    assert man["data"]["licence"] == "CC BY-NC 4.0" and man["training"]["steps"] == r2.steps
+    assert man["obs_spec_version"] == obs_spec.OBS_SPEC_VERSION and man["reward"]["weights"]["alpha_amp"] == 0.5
+    assert "non-commercial" in (folder / "README.md").read_text()
+    ck = torch.load(folder / "checkpoint.pt", weights_only=False)
+    assert "optim" not in ck and ck["iteration"] == 14
+    again = export_from_checkpoint(r2.checkpoint_path, tmp_path / "again")
+    assert (again / "policy.onnx").is_file()
+
+    from _runtime_helpers import make_teacher_bundle, synthetic
+    from physhmr.runtime import stages
+    from physhmr.runtime.pipeline import Pipeline, PipelineConfig
+
+    monkeypatch.setattr(stages, "DEFAULT_STUDENT", folder)  # what policies/default is for the runtime
+    tb = make_teacher_bundle(tmp_path / "teacher")
+    clip = procedural.wave(1.0)
+    opened, _ = synthetic(clip)
+    p = Pipeline(opened, PipelineConfig(mode="auto", teacher=str(tb), progress=False))
+    assert p.mode == "v2a" and p.student.bundle.folder == folder
+    s = p.run()
+    assert s.ticks == clip.num_frames and s.nan_skipped == 0
