@@ -383,7 +383,11 @@ class StudentPolicy:
             self.obs[0, sl] = fields[name]
         so = obs_spec.SELF.size
         self.obs[0, :so] = fields["self"]
-        a = self.session.run(None, {self.input_name: self.obs})[0][0].astype(np.float64)
+        return self.targets_from_obs(self.obs)
+
+    def targets_from_obs(self, obs: np.ndarray) -> np.ndarray:
+        """PD targets (69,) from a ready (1, 540) student observation."""
+        a = self.session.run(None, {self.input_name: np.asarray(obs, np.float32).reshape(1, -1)})[0][0].astype(np.float64)
         check_finite("student policy", a)
         return self.bundle.action_offset + self.bundle.action_scale * np.clip(a, -1.0, 1.0)
 

@@ -374,3 +374,47 @@ def test_runner_distils_resumes_exports_and_the_runtime_runs_it(tmp_path, monkey
     assert p.mode == "v2a" and p.student.bundle.folder == folder
     s = p.run()
     assert s.ticks == clip.num_frames and s.nan_skipped == 0
+
+
+@needs_encoder
+def test_bench_track_and_v2a_rows(tmp_path):
+    """The harness's physics rows run the runtime's policies on synthetic streams; the visual checks
+    (F_t zeroed, rays from another clip) change what the student does."""
+    import shutil
+
+    from _runtime_helpers import make_student_bundle, make_teacher_bundle
+    from physhmr.policies.bundle import write_manifest
+    from physhmr.training import bench_quality as B
+    from physhmr.training.synthetic import Noise
+
+    student = make_student_bundle(tmp_path / "student")  # a linear student policy with the real encoder
+    shutil.copy2(ENCODER / "encoder.onnx", student / "encoder.onnx")
+    write_manifest(student, "student", "absolute", {"policy": "policy.onnx", "encoder": "encoder.onnx"},
+                   {"policy": ["student"]})
+    teacher = make_teacher_bundle(tmp_path / "teacher")
+    ctx = B.Context(30.0, None, None, teacher, student)
+    clips = [("walk", procedural.walk(2.0).slice(0, 40)), ("wave", procedural.wave(2.0).slice(0, 40))]
+    methods = ["track", "v2a", "v2a-nofeat", "v2a-shuffle"]
+    rows, ms = B.run_synthetic(clips, methods, ctx, camera_seed=3, noise=Noise(enabled=False))
+    assert {r["method"] for r in rows} == {"gt", *methods} and len(rows) == 2 * 5
+    by = {(r["clip"], r["method"]): r for r in rows}
+    for (clip, m), r in by.items():
+        assert np.isfinite(r["mpjpe"]) and np.isfinite(r["fs"]) and r["resets"] >= 0, (clip, m)
+    assert by[("wave", "v2a")]["mpjpe"] != by[("wave", "v2a-shuffle")]["mpjpe"]
+    assert by[("walk", "v2a")]["mpjpe"] != by[("walk", "v2a-nofeat")]["mpjpe"]
+    summary = B.summarise(rows)
+    assert [s["method"] for s in summary] == ["gt", *methods] and "mpjpe_all" in summary[1]
+    assert "resets" in B.write_outputs(summary, rows, tmp_path / "bq", "test").read_text()
+
+
+def test_config_base_chain(tmp_path):
+    (tmp_path / "a.toml").write_text('base = "b.toml"\n[student]\nguidance = "none"\n')
+    (tmp_path / "b.toml").write_text('[student]\nguidance = "rays"\ndistill_iters = 7\n')
+    cfg = load_config(tmp_path / "a.toml", cls=StudentConfig)
+    assert cfg.student.guidance == "none" and cfg.student.distill_iters == 7  # the variant wins over its base
+    (tmp_path / "b.toml").write_text('base = "a.toml"\n')
+    with pytest.raises(ValueError, match="circular"):
+        load_config(tmp_path / "a.toml", cls=StudentConfig)
+    (tmp_path / "c.toml").write_text('base = "missing.toml"\n')
+    with pytest.raises(FileNotFoundError, match="missing.toml"):
+        load_config(tmp_path / "c.toml", cls=StudentConfig)

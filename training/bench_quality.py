@@ -51,6 +51,10 @@ class Context:
     fps: float
     encoder_path: Path | None
     kin_config: object | None
+    teacher_path: Path | None = None
+    """Teacher bundle of the ``track`` row (default policies/teacher)."""
+    student_path: Path | None = None
+    """Student bundle of the ``v2a`` rows (default policies/default)."""
 
 
 def _pose_frames(stream, t: int) -> SimpleNamespace:
@@ -115,8 +119,17 @@ METHODS: dict[str, Callable[[Context], Callable]] = {
     "kin": lambda ctx: kin_method(ctx, True),  # the runtime's Kin: encoder pose refined on the landmarks, rays
     "kin-enc": lambda ctx: kin_method(ctx, True, refine=False),  # the paper's Kin: the encoder's pose as is
     "kin-ik": lambda ctx: kin_method(ctx, False),  # the fallback without an encoder: IK of world landmarks
+    "track": lambda ctx: _policies().track_method(ctx),  # the teacher tracking Kin (the paper's "x PHC+" row)
+    "v2a": lambda ctx: _policies().v2a_method(ctx),  # the student
+    "v2a-nofeat": lambda ctx: _policies().v2a_method(ctx, "nofeat"),  # the student with F_t zeroed
+    "v2a-shuffle": lambda ctx: _policies().v2a_method(ctx, "shuffle"),  # rays from another clip's stream
 }
-"""Method registry: issue 6 adds ``track`` and ``v2a`` here."""
+"""Method registry (physics rows in ``training/bench_policies.py``)."""
+
+
+def _policies():
+    from . import bench_policies
+    return bench_policies
 
 
 # ------------------------------------------------------------------------------ synthetic mode
@@ -154,12 +167,14 @@ def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int = CA
         rng = np.random.default_rng([camera_seed, i])
         st = make_stream(clip, rng, noise=noise, name=name)
         gt = clip.body_pos
-        rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps)})
+        rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps), "resets": 0})
         for m, run in runners.items():
             t0 = time.perf_counter()
+            before = getattr(run, "resets", 0)
             pred = run(st)
             timing[m] += time.perf_counter() - t0
-            rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps)})
+            rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps),
+                         "resets": getattr(run, "resets", 0) - before})  # physics rows: fall resets
     frames = sum(len(c) for _, c in clips)
     return rows, {m: 1000 * timing[m] / max(frames, 1) for m in methods}
 
@@ -180,6 +195,8 @@ def summarise(rows: list[dict]) -> list[dict]:
         for k in M.METRIC_NAMES:
             row[f"{k}"] = float(np.nanmean([r[k] for r in sh])) if sh else math.nan
             row[f"{k}_own"] = float(np.nanmean([r[k] for r in own])) if own else math.nan
+            row[f"{k}_all"] = float(np.nanmean([r[k] for r in mine]))
+        row["resets"] = int(sum(r.get("resets", 0) for r in mine))
         out.append(row)
     return out
 
@@ -204,6 +221,11 @@ def write_outputs(summary: list[dict], rows: list[dict], out: Path, title: str, 
     for r in summary:
         cells = [f"{r[c]:.1f} ({r[c + '_own']:.1f})" for c in cols]
         lines.append(f"| {r['method']} | {r['sr_pa100']:.1f} | {r['sr_pa50_all']:.1f} | " + " | ".join(cells) + " |")
+    lines += ["", "Means over all clips, successes or not (physics rows: fall resets to Kin counted):", "",
+              "| method | resets | " + " | ".join(f"{c.upper()} ({M.METRIC_UNITS[c]})" for c in cols) + " |",
+              "|" + "---|" * (2 + len(cols))]
+    for r in summary:
+        lines.append(f"| {r['method']} | {r.get('resets', 0)} | " + " | ".join(f"{r[c + '_all']:.1f}" for c in cols) + " |")
     if extra:
         lines += ["", "```", json.dumps(extra, indent=2), "```"]
     (out / "table.md").write_text("\n".join(lines) + "\n")
@@ -305,7 +327,8 @@ def _run_cli(args) -> int:
 
     kin_cfg = KinConfig.from_toml(args.kin_config) if args.kin_config else default_config()
     enc = Path(args.encoder) if args.encoder else DEFAULT_ENCODER
-    ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg)
+    ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg,
+                  Path(args.teacher) if args.teacher else None, Path(args.student) if args.student else None)
     out = Path(args.out)
     if args.video:
         video = Path(args.video)
@@ -352,6 +375,8 @@ def register(sub) -> None:
     q.add_argument("--camera-seed", type=int, default=CAMERA_SEED)
     q.add_argument("--encoder", default=None, help=f"encoder bundle folder (default {DEFAULT_ENCODER})")
     q.add_argument("--kin-config", default=None, help="kin TOML (default: the shipped tuned one)")
+    q.add_argument("--teacher", default=None, help="teacher bundle of the track row (default policies/teacher)")
+    q.add_argument("--student", default=None, help="student bundle of the v2a rows (default policies/default)")
     q.add_argument("--video", default=None, help="real-video mode (no ground truth)")
     q.add_argument("--video-encoder", action="store_true", help="real-video mode: Kin with the encoder")
     q.add_argument("--hfov", type=float, default=60.0, help="real-video mode: guessed horizontal FOV")

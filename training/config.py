@@ -250,18 +250,30 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
+def _merge_file(cfg, p: Path, seen: list[Path]) -> None:
+    """Merge TOML file ``p`` into ``cfg``; a top-level ``base = "other.toml"`` (relative to ``p``) is
+    merged first, so variants (the ablations) state only what they change."""
+    if not p.is_file():
+        raise FileNotFoundError(f"config file not found: {p}" + (f" (base of {seen[-1]})" if seen else ""))
+    if p.resolve() in seen:
+        raise ValueError(f"{p}: circular 'base' chain: {' -> '.join(map(str, seen))}")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{p}: invalid TOML: {exc}") from None
+    base = data.pop("base", None)
+    if base is not None:
+        if not isinstance(base, str):
+            raise ValueError(f"{p}: 'base' must be a file name, got {base!r}")
+        _merge_file(cfg, p.parent / base, seen + [p.resolve()])
+    _merge(cfg, data, str(p))
+
+
 def load_config(path: str | Path | None = None, overrides: dict | None = None, cls=TeacherConfig):
     """``cls`` (TeacherConfig or StudentConfig) from TOML, then ``--set`` overrides; unknown keys fail."""
     cfg = cls()
     if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise FileNotFoundError(f"config file not found: {p}")
-        try:
-            data = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{p}: invalid TOML: {exc}") from None
-        _merge(cfg, data, str(p))
+        _merge_file(cfg, Path(path), [])
     if overrides:
         _merge(cfg, overrides, "overrides")
     return cfg

@@ -81,6 +81,11 @@ def build_stream_obs(clip, key: tuple, encoder, cams: CameraDistribution | None 
     if st is None:
         raise RuntimeError(f"stream {key} of clip {clip.name!r}: the camera estimate failed {MAX_CAMERA_TRIES} times "
                            f"({last})")
+    return stream_obs(st, encoder, (clip.name,) + tuple(key))
+
+
+def stream_obs(st, encoder, key: tuple = ()) -> StreamObs:
+    """Per-tick student inputs of a ready ``synthetic.Stream`` (the benchmark's streams come this way)."""
     x = st.encoder_inputs()
     rows = np.nonzero(st.received)[0]
     enc = encoder.run_sequence(x[rows])
@@ -91,7 +96,7 @@ def build_stream_obs(clip, key: tuple, encoder, cams: CameraDistribution | None 
     conf = st.confidence[:, sk.RAY_SITE_BLAZEPOSE]
     ray_conf = conf[jf].astype(np.float32)
     ray_conf[~(st.received & st.found)[jf]] = 0.0  # no person seen yet
-    return StreamObs(key=(clip.name,) + tuple(key), feature=np.asarray(enc["feature"][pos[j]], np.float32),
+    return StreamObs(key=tuple(key), feature=np.asarray(enc["feature"][pos[j]], np.float32),
                      root_rot_next_cam=np.asarray(enc["root_rot_next"][pos[j]], np.float32),
                      ray_px=px[jf].astype(np.float32), ray_conf=ray_conf,
                      K=np.asarray(st.K, np.float64), T_hat_c2w=np.asarray(st.T_hat_c2w, np.float64), delay=st.delay)

@@ -1,0 +1,145 @@
+"""Physics rows of the quality benchmark: ``track`` (the teacher tracking Kin) and ``v2a`` (the student),
+plus the two checks that the student's visual input does the work (``v2a-nofeat``: F_t zeroed;
+``v2a-shuffle``: the rays and their confidences taken from another clip's stream).
+
+Both run the runtime's own pieces on one :class:`~physhmr.sim.shadow.ShadowSim` per clip at 30 Hz:
+
+- ``track``: Kin (``runtime/kin.py``, with the encoder, as ``bench_quality.kin_method``) gives the
+  pose at each tick (held over drops, ``stream.delay`` ticks late); the reference at t + 1 is its
+  causal constant-velocity extrapolation (``runtime.stages.extrapolate``), the teacher reads it through
+  ``runtime.stages.ReferenceState`` and acts through ``runtime.stages.TeacherPolicy`` — the runtime's
+  track mode, without its no-person and re-acquisition blending.
+- ``v2a``: the student bundle (``runtime.stages.StudentPolicy``) on ``sim.observations.student_obs``
+  of the stream's per-tick inputs (``training.student_streams.stream_obs``: the encoder stepped over
+  the received frames, delay and drops as the runtime sees them).
+
+The humanoid starts at Kin's first estimate; when it falls (``ShadowSim.fallen``) it is reset to the
+current Kin pose, as the runtime does, and the reset is counted.  Output: the simulated bodies (T, 24, 3).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Callable
+
+import numpy as np
+
+from physhmr.sim import skeleton as sk
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_TEACHER = REPO_ROOT / "policies" / "teacher"
+DEFAULT_STUDENT = REPO_ROOT / "policies" / "default"
+
+
+def kin_ticks(ctx, stream) -> list:
+    """Kin's estimate (a KinFrame) shown at each tick: newest received frame <= t - delay."""
+    from physhmr.runtime.encoder import CausalEncoder
+    from physhmr.runtime.kin import KinematicEstimator, default_config
+
+    from .bench_quality import _camera, _pose_frames
+
+    kin = KinematicEstimator(_camera(stream), ctx.kin_config or default_config())
+    enc = CausalEncoder(ctx.encoder_path) if ctx.encoder_path is not None else None
+    per_frame = []
+    for t in range(len(stream.found)):
+        if not stream.received[t]:
+            per_frame.append(None)
+            continue
+        pr = _pose_frames(stream, t)
+        eo = enc.step(pr, stream.K, float(stream.dt[t])) if enc is not None else None
+        per_frame.append(kin.update(pr, t / ctx.fps, encoder_out=eo if pr.found else None))
+    held, last = [], per_frame[0]
+    for f in per_frame:
+        if f is not None:
+            last = f
+        held.append(last)
+    return [held[max(0, t - stream.delay)] for t in range(len(held))]
+
+
+class _Sim:
+    """A ShadowSim that starts at and falls back to Kin poses (the runtime's reset)."""
+
+    def __init__(self):
+        from physhmr.sim.shadow import ShadowSim
+
+        self.sim = ShadowSim()
+        self.resets = 0
+
+    def reset_to(self, k) -> None:
+        lift = 0.03 + 0.012 - float(np.asarray(k.site_pos)[:, 2].min())
+        pos = np.asarray(k.root_pos, np.float64) + np.array([0.0, 0.0, max(0.0, lift)])
+        self.sim.reset_pose(pos, k.root_quat, np.clip(k.hinges, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]))
+
+    def step(self, targets, k) -> np.ndarray:
+        diverged = self.sim.step1(targets)
+        if diverged or bool(self.sim.fallen()[0]):
+            self.reset_to(k)
+            self.resets += 1
+        return self.sim.body_pos[0].copy()
+
+
+def track_method(ctx, teacher: str | Path | None = None) -> Callable:
+    from physhmr.runtime.stages import Pose, ReferenceState, TeacherPolicy, extrapolate
+    from physhmr.sim.observations import BodyState
+
+    policy = TeacherPolicy(Path(teacher or getattr(ctx, "teacher_path", None) or DEFAULT_TEACHER))
+    ref_state = ReferenceState()
+    dt = 1.0 / ctx.fps
+
+    def run(stream) -> np.ndarray:
+        ks = kin_ticks(ctx, stream)
+        s = _Sim()
+        s.reset_to(ks[0])
+        out = np.empty((len(ks), sk.NUM_BODIES, 3))
+        prev = Pose(ks[0].root_pos, ks[0].root_quat, ks[0].hinges)
+        for t, k in enumerate(ks):
+            cur = Pose(k.root_pos, k.root_quat, k.hinges)
+            nxt = extrapolate(prev, cur, 1.0)
+            ref = ref_state(cur, nxt, dt)
+            targets = policy.targets(BodyState.from_sim(s.sim), ref, nxt.hinges, (nxt.hinges - cur.hinges) / dt)
+            out[t] = s.step(targets, k)
+            prev = cur
+        run.resets = getattr(run, "resets", 0) + s.resets
+        return out
+
+    return run
+
+
+def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Callable:
+    """``variant``: "" (the student), "nofeat" (F_t zeroed), "shuffle" (rays from the previous clip's stream)."""
+    from physhmr.runtime.encoder import CausalEncoder
+    from physhmr.runtime.stages import StudentPolicy
+    from physhmr.sim.observations import BodyState, student_obs
+
+    from .student_streams import stream_obs
+
+    folder = Path(student or getattr(ctx, "student_path", None) or DEFAULT_STUDENT)
+    policy = StudentPolicy(folder)
+    enc = CausalEncoder(policy.bundle.path("encoder"))
+    state = SimpleNamespace(prev=None)
+
+    def run(stream) -> np.ndarray:
+        ks = kin_ticks(ctx, stream)
+        so = stream_obs(stream, enc)
+        px, conf = so.ray_px, so.ray_conf
+        if variant == "shuffle":
+            other = state.prev if state.prev is not None and len(state.prev.ray_px) == len(px) else None
+            state.prev = so
+            if other is None:  # the first clip: its own rays, time-reversed
+                px, conf = px[::-1], conf[::-1]
+            else:
+                px, conf = other.ray_px, other.ray_conf
+        feat = np.zeros_like(so.feature) if variant == "nofeat" else so.feature
+        s = _Sim()
+        s.reset_to(ks[0])
+        out = np.empty((len(ks), sk.NUM_BODIES, 3))
+        for t, k in enumerate(ks):
+            obs = student_obs(BodyState.from_sim(s.sim), s.sim.site_pos, feat[t:t + 1], so.root_rot_next_cam[t:t + 1],
+                              px[t:t + 1], conf[t:t + 1], so.K, so.T_hat_c2w)
+            out[t] = s.step(policy.targets_from_obs(obs), k)
+        run.resets = getattr(run, "resets", 0) + s.resets
+        return out
+
+    return run
+
