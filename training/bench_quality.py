@@ -135,8 +135,10 @@ def _policies():
 # ------------------------------------------------------------------------------ synthetic mode
 
 
-def test_clips(library: Path, split_file: Path, clip_len: int = 100, max_clips: int | None = None):
-    """(name, MotionClip) of the test split cut into ``clip_len``-frame pieces (remainders dropped)."""
+def test_clips(library: Path, split_file: Path, clip_len: int = 100, max_clips: int | None = None,
+               contents: list[str] | None = None):
+    """(name, MotionClip) of the test split cut into ``clip_len``-frame pieces (remainders dropped);
+    ``contents``: keep only clips whose content starts with one of these prefixes (e.g. ["walk"])."""
     from physhmr.sim.motion import MotionLibrary
 
     lib = MotionLibrary.load(library)
@@ -144,6 +146,8 @@ def test_clips(library: Path, split_file: Path, clip_len: int = 100, max_clips: 
     out = []
     for n in test:
         c = lib[n]
+        if contents and not str(c.meta.get("content", "")).startswith(tuple(contents)):
+            continue
         for s in range(0, c.num_frames - clip_len + 1, clip_len):
             out.append((f"{Path(n).stem}@{s}", c, s))
     if max_clips:
@@ -353,10 +357,14 @@ def _run_cli(args) -> int:
     for p, what in ((lib, "motion library"), (split, "test split file")):
         if not p.is_file():
             raise SystemExit(f"{what} not found: {p}")
-    clips = test_clips(lib, split, args.clip_len, args.max_clips)
+    contents = [c for c in (args.contents or "").split(",") if c]
+    clips = test_clips(lib, split, args.clip_len, args.max_clips, contents or None)
+    if not clips:
+        raise SystemExit(f"no test clips of {args.clip_len} frames" + (f" with content {contents}" if contents else ""))
     rows, ms = run_synthetic(clips, methods, ctx, args.camera_seed)
     summary = summarise(rows)
-    md = write_outputs(summary, rows, out, f"Quality benchmark: test split, {len(clips)} clips of {args.clip_len} frames, "
+    subset = f" ({','.join(contents)})" if contents else ""
+    md = write_outputs(summary, rows, out, f"Quality benchmark: test split{subset}, {len(clips)} clips of {args.clip_len} frames, "
                        f"camera seed {args.camera_seed}", extra={"ms_per_frame": ms})
     print(md.read_text())
     print(f"wrote {out}/table.md, table.csv, chart.png, per_clip.csv")
@@ -373,6 +381,7 @@ def register(sub) -> None:
     q.add_argument("--clip-len", type=int, default=100)
     q.add_argument("--max-clips", type=int, default=None, help="evenly spaced subset of the test clips")
     q.add_argument("--camera-seed", type=int, default=CAMERA_SEED)
+    q.add_argument("--contents", default=None, help="comma list of content prefixes to keep (e.g. walk)")
     q.add_argument("--encoder", default=None, help=f"encoder bundle folder (default {DEFAULT_ENCODER})")
     q.add_argument("--kin-config", default=None, help="kin TOML (default: the shipped tuned one)")
     q.add_argument("--teacher", default=None, help="teacher bundle of the track row (default policies/teacher)")
