@@ -143,3 +143,51 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
 
     return run
 
+
+
+# ----------------------------------------------------------------------------- real video, whole pipeline
+
+
+def recording_metrics(path: str | Path) -> dict:
+    """From a ``physhmr run`` recording: FS / HV / penetration / jitter of the avatar (FK of its qpos) and
+    the 2D reprojection error of its keypoint sites against the detector's keypoints (px), on the
+    ticks with a camera model."""
+    from physhmr.runtime.recording import load_recording
+    from physhmr.sim import metrics as M
+    from physhmr.sim.motion import Kinematics
+    from physhmr.sim.rays import project_points
+
+    rec = load_recording(path)
+    ok = np.isfinite(rec["camera_K"]).all(axis=(1, 2))
+    q = rec["qpos"][ok]
+    bpos, _, _ = Kinematics()(q[:, :3], q[:, 3:7], q[:, 7:])
+    err = []
+    for K, T, sp, px, c in zip(rec["camera_K"][ok], rec["camera_T"][ok], rec["site_pos"][ok], rec["keypoints_px"][ok],
+                               rec["keypoints_conf"][ok]):
+        pr, _ = project_points(np.asarray(sp, np.float64), K, T)
+        err.append(M.reprojection_error(pr, px[sk.SITE_BLAZEPOSE], c[sk.SITE_BLAZEPOSE]))
+    return {"ticks": int(ok.sum()), "reprojection_px": float(np.nanmean(err)), **M.plausibility(bpos, 30.0)}
+
+
+def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: str | Path | None = None,
+                student: str | Path | None = None, max_frames: int = 0) -> list[dict]:
+    """``video`` through the whole runtime once per mode (BlazePose runs once: the kinematic run's
+    recording is replayed for the others); per mode the fall resets and :func:`recording_metrics`."""
+    from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, first = [], None
+    for mode in modes:
+        rec = out / f"{mode}.npz"
+        cfg = PipelineConfig(mode=mode, record=str(rec), telemetry=str(out / f"{mode}.jsonl"), progress=False,
+                             max_frames=max_frames,
+                             policy=str(student) if (student and mode == "v2a") else None,
+                             teacher=str(teacher) if teacher else None)
+        src = open_source(str(first or video), cfg)
+        s = Pipeline(src, cfg).run()
+        if first is None:
+            first = rec
+        rows.append({"mode": s.mode, "ticks_total": s.ticks, "resets": s.resets, "diverged": s.diverged,
+                     "nan_skipped": s.nan_skipped, **recording_metrics(rec)})
+    return rows

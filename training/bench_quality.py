@@ -334,6 +334,20 @@ def _run_cli(args) -> int:
     ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg,
                   Path(args.teacher) if args.teacher else None, Path(args.student) if args.student else None)
     out = Path(args.out)
+    if args.video and args.video_modes:
+        from .bench_policies import video_modes
+        video = Path(args.video)
+        if not video.is_file():
+            raise SystemExit(f"video not found: {video}")
+        rows = video_modes(video, out, [m for m in args.video_modes.split(",") if m], args.teacher, args.student)
+        cols = ["ticks", "resets", "reprojection_px", "fs", "hv", "penetration", "jitter"]
+        lines = [f"# {video.name} through the whole pipeline, per mode (no ground truth)", "",
+                 "| mode | " + " | ".join(cols) + " |", "|" + "---|" * (1 + len(cols))]
+        lines += ["| " + r["mode"] + " | " + " | ".join(f"{r[c]:.1f}" if isinstance(r[c], float) else str(r[c])
+                                                      for c in cols) + " |" for r in rows]
+        (out / "table.md").write_text("\n".join(lines) + "\n")
+        print((out / "table.md").read_text())
+        return 0
     if args.video:
         video = Path(args.video)
         if not video.is_file():
@@ -388,6 +402,8 @@ def register(sub) -> None:
     q.add_argument("--student", default=None, help="student bundle of the v2a rows (default policies/default)")
     q.add_argument("--video", default=None, help="real-video mode (no ground truth)")
     q.add_argument("--video-encoder", action="store_true", help="real-video mode: Kin with the encoder")
+    q.add_argument("--video-modes", default=None, help="real-video mode through the whole pipeline, once per mode "
+                   "(e.g. kinematic,track,v2a): fall resets, FS/HV/penetration, reprojection of the avatar's sites")
     q.add_argument("--hfov", type=float, default=60.0, help="real-video mode: guessed horizontal FOV")
     q.add_argument("--out", default="runs/bench_quality")
     q.set_defaults(func=_run_cli)
