@@ -418,3 +418,16 @@ def test_config_base_chain(tmp_path):
     (tmp_path / "c.toml").write_text('base = "missing.toml"\n')
     with pytest.raises(FileNotFoundError, match="missing.toml"):
         load_config(tmp_path / "c.toml", cls=StudentConfig)
+
+
+def test_log_rows_keep_the_files_columns(tmp_path):
+    import csv
+
+    from physhmr.training.runner import RunnerBase
+
+    r = RunnerBase()
+    r.rank, r.out = 0, tmp_path
+    r.write_log({"iteration": 1, "a": 1.0})
+    r.write_log({"iteration": 2, "b": 5.0, "a": 2.0})  # a new column is dropped, never shifts the row
+    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    assert rows == [{"iteration": "1", "a": "1.0"}, {"iteration": "2", "a": "2.0"}]

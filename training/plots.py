@@ -35,6 +35,9 @@ def plot_training_log(log: str | Path, out: str | Path | None = None) -> Path:
         ("success / stage", ["episode/success", "stage"]),
         ("throughput (steps/s)", ["steps_per_s"]),
     ]
+    if "distill/rmse_rad" in c:  # the student's log
+        panels[2] = ("distillation: rmse to the teacher (rad), β", ["distill/rmse_rad", "beta", "episode/success"])
+        panels[3] = ("AMP discriminator", ["amp/d_real", "amp/d_fake"])
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
     for ax, (title, keys) in zip(axes.ravel(), panels):
         for k in keys:

@@ -183,8 +183,14 @@ class RunnerBase:
         if self.rank != 0:
             return
         new = not self.log_path.is_file()
+        fields = list(row.keys())
+        if not new:  # keep the file's columns (a row never shifts under another header)
+            with open(self.log_path, newline="") as f:
+                header = next(csv.reader(f), None)
+            if header:
+                fields = header
         with open(self.log_path, "a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(row.keys()), extrasaction="ignore")
+            w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
             if new:
                 w.writeheader()
             w.writerow(row)

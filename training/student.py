@@ -253,8 +253,9 @@ class StudentRunner(RunnerBase):
         else:
             with torch.no_grad():
                 logs["distill/rmse_rad"] = float(torch.sqrt(distill_loss(self.model.act_mean(roll_s), targets)))
-        if self.amp is not None and fakes:
-            logs.update(self.amp.update(torch.cat(fakes)))
+        if self.amp is not None:  # the same log columns every iteration (nan: no policy windows to train on)
+            logs.update(self.amp.update(torch.cat(fakes)) if fakes else
+                        {k: float("nan") for k in ("amp/loss", "amp/d_real", "amp/d_fake", "amp/gp")})
         self.model.obs_norm.update(roll_s)
         self.model.critic_obs_norm.update(roll_c)
         t2 = time.perf_counter()
