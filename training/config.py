@@ -182,6 +182,12 @@ class StudentSettings:
     beta_decay_iters: int = 100
     """β (the probability that the teacher's action is executed) decays linearly 1 → 0 over these."""
     beta_start: float = 1.0
+    ppo_lr: float = 2e-5
+    """Learning rate once the critic warm-up and PPO start (``ppo.lr`` is the distillation phase's).
+    Measured: at 3e-4 the PPO phase wrecked a distilled student within 30 iterations (KL ~50 per
+    update, episodes 33 -> 4 steps; runs/ppo_collapse in docs/student.md)."""
+    ppo_log_std: float = -2.9
+    """Action log-std from the warm-up on (the policy samples from then; ``ppo.log_std`` is the initial value)."""
     explore_in_distill: bool = False
     """Sample the student's Gaussian while distilling (else it acts with its mean: DAgger)."""
     guidance: str = "rays"

@@ -199,6 +199,13 @@ class StudentRunner(RunnerBase):
         phase = phase_at(it, cfg)
         beta = beta_at(it, cfg)
         sample = phase != "distill" or cfg.student.explore_in_distill
+        lr = cfg.ppo.lr if phase == "distill" else cfg.student.ppo_lr
+        if self.ppo.lr != lr:
+            self.ppo.lr = lr
+            for g in self.ppo.opt.param_groups:
+                g["lr"] = lr
+        if phase != "distill":
+            self.model.log_std.fill_(cfg.student.ppo_log_std)
         t0 = time.perf_counter()
         terms_sum: dict[str, float] = {}
         eps = []
@@ -248,7 +255,9 @@ class StudentRunner(RunnerBase):
 
         logs = self.ppo.update(self.gen, policy_frozen=phase == "warmup", surrogate=phase == "ppo",
                                aux_loss=aux if cfg.student.distill else None)
-        if "distill/loss" in logs:
+        if cfg.student.distill:
+            logs.setdefault("distill/loss", float("nan"))  # (warm-up: the policy is frozen)
+        if np.isfinite(logs.get("distill/loss", float("nan"))):
             logs["distill/rmse_rad"] = float(np.sqrt(logs["distill/loss"]))
         else:
             with torch.no_grad():
