@@ -431,3 +431,16 @@ def test_log_rows_keep_the_files_columns(tmp_path):
     r.write_log({"iteration": 2, "b": 5.0, "a": 2.0})  # a new column is dropped, never shifts the row
     rows = list(csv.DictReader(open(tmp_path / "log.csv")))
     assert rows == [{"iteration": "1", "a": "1.0"}, {"iteration": "2", "a": "2.0"}]
+
+
+def test_committed_default_bundle_is_the_runtimes_default():
+    from physhmr.runtime.stages import DEFAULT_STUDENT, StudentPolicy, find_bundles
+
+    if not (DEFAULT_STUDENT / "manifest.json").is_file():
+        pytest.skip("policies/default not exported yet")
+    assert find_bundles(None, None)[0] == DEFAULT_STUDENT
+    p = StudentPolicy(DEFAULT_STUDENT)
+    t = p.targets_from_obs(np.zeros((1, obs_spec.STUDENT.size), np.float32))
+    assert t.shape == (sk.NUM_HINGES,) and np.isfinite(t).all()
+    assert p.bundle.manifest["data"]["licence"] == "CC BY-NC 4.0" and p.bundle.manifest["training"]["steps"] > 0
+    assert (DEFAULT_STUDENT / "checkpoint.pt").stat().st_size < 20e6
