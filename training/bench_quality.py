@@ -51,6 +51,10 @@ class Context:
     fps: float
     encoder_path: Path | None
     kin_config: object | None
+    teacher_path: Path | None = None
+    """Teacher bundle of the ``track`` row (default policies/teacher)."""
+    student_path: Path | None = None
+    """Student bundle of the ``v2a`` rows (default policies/default)."""
 
 
 def _pose_frames(stream, t: int) -> SimpleNamespace:
@@ -115,15 +119,26 @@ METHODS: dict[str, Callable[[Context], Callable]] = {
     "kin": lambda ctx: kin_method(ctx, True),  # the runtime's Kin: encoder pose refined on the landmarks, rays
     "kin-enc": lambda ctx: kin_method(ctx, True, refine=False),  # the paper's Kin: the encoder's pose as is
     "kin-ik": lambda ctx: kin_method(ctx, False),  # the fallback without an encoder: IK of world landmarks
+    "track": lambda ctx: _policies().track_method(ctx),  # the teacher tracking Kin (the paper's "x PHC+" row)
+    "v2a": lambda ctx: _policies().v2a_method(ctx),  # the student
+    "v2a-nofeat": lambda ctx: _policies().v2a_method(ctx, "nofeat"),  # the student with F_t zeroed
+    "v2a-shuffle": lambda ctx: _policies().v2a_method(ctx, "shuffle"),  # rays from another clip's stream
 }
-"""Method registry: issue 6 adds ``track`` and ``v2a`` here."""
+"""Method registry (physics rows in ``training/bench_policies.py``)."""
+
+
+def _policies():
+    from . import bench_policies
+    return bench_policies
 
 
 # ------------------------------------------------------------------------------ synthetic mode
 
 
-def test_clips(library: Path, split_file: Path, clip_len: int = 100, max_clips: int | None = None):
-    """(name, MotionClip) of the test split cut into ``clip_len``-frame pieces (remainders dropped)."""
+def test_clips(library: Path, split_file: Path, clip_len: int = 100, max_clips: int | None = None,
+               contents: list[str] | None = None):
+    """(name, MotionClip) of the test split cut into ``clip_len``-frame pieces (remainders dropped);
+    ``contents``: keep only clips whose content starts with one of these prefixes (e.g. ["walk"])."""
     from physhmr.sim.motion import MotionLibrary
 
     lib = MotionLibrary.load(library)
@@ -131,6 +146,8 @@ def test_clips(library: Path, split_file: Path, clip_len: int = 100, max_clips: 
     out = []
     for n in test:
         c = lib[n]
+        if contents and not str(c.meta.get("content", "")).startswith(tuple(contents)):
+            continue
         for s in range(0, c.num_frames - clip_len + 1, clip_len):
             out.append((f"{Path(n).stem}@{s}", c, s))
     if max_clips:
@@ -154,12 +171,14 @@ def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int = CA
         rng = np.random.default_rng([camera_seed, i])
         st = make_stream(clip, rng, noise=noise, name=name)
         gt = clip.body_pos
-        rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps)})
+        rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps), "resets": 0})
         for m, run in runners.items():
             t0 = time.perf_counter()
+            before = getattr(run, "resets", 0)
             pred = run(st)
             timing[m] += time.perf_counter() - t0
-            rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps)})
+            rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps),
+                         "resets": getattr(run, "resets", 0) - before})  # physics rows: fall resets
     frames = sum(len(c) for _, c in clips)
     return rows, {m: 1000 * timing[m] / max(frames, 1) for m in methods}
 
@@ -180,6 +199,8 @@ def summarise(rows: list[dict]) -> list[dict]:
         for k in M.METRIC_NAMES:
             row[f"{k}"] = float(np.nanmean([r[k] for r in sh])) if sh else math.nan
             row[f"{k}_own"] = float(np.nanmean([r[k] for r in own])) if own else math.nan
+            row[f"{k}_all"] = float(np.nanmean([r[k] for r in mine]))
+        row["resets"] = int(sum(r.get("resets", 0) for r in mine))
         out.append(row)
     return out
 
@@ -204,6 +225,11 @@ def write_outputs(summary: list[dict], rows: list[dict], out: Path, title: str, 
     for r in summary:
         cells = [f"{r[c]:.1f} ({r[c + '_own']:.1f})" for c in cols]
         lines.append(f"| {r['method']} | {r['sr_pa100']:.1f} | {r['sr_pa50_all']:.1f} | " + " | ".join(cells) + " |")
+    lines += ["", "Means over all clips, successes or not (physics rows: fall resets to Kin counted):", "",
+              "| method | resets | " + " | ".join(f"{c.upper()} ({M.METRIC_UNITS[c]})" for c in cols) + " |",
+              "|" + "---|" * (2 + len(cols))]
+    for r in summary:
+        lines.append(f"| {r['method']} | {r.get('resets', 0)} | " + " | ".join(f"{r[c + '_all']:.1f}" for c in cols) + " |")
     if extra:
         lines += ["", "```", json.dumps(extra, indent=2), "```"]
     (out / "table.md").write_text("\n".join(lines) + "\n")
@@ -305,8 +331,23 @@ def _run_cli(args) -> int:
 
     kin_cfg = KinConfig.from_toml(args.kin_config) if args.kin_config else default_config()
     enc = Path(args.encoder) if args.encoder else DEFAULT_ENCODER
-    ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg)
+    ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg,
+                  Path(args.teacher) if args.teacher else None, Path(args.student) if args.student else None)
     out = Path(args.out)
+    if args.video and args.video_modes:
+        from .bench_policies import video_modes
+        video = Path(args.video)
+        if not video.is_file():
+            raise SystemExit(f"video not found: {video}")
+        rows = video_modes(video, out, [m for m in args.video_modes.split(",") if m], args.teacher, args.student)
+        cols = ["ticks", "resets", "reprojection_px", "fs", "hv", "penetration", "jitter"]
+        lines = [f"# {video.name} through the whole pipeline, per mode (no ground truth)", "",
+                 "| mode | " + " | ".join(cols) + " |", "|" + "---|" * (1 + len(cols))]
+        lines += ["| " + r["mode"] + " | " + " | ".join(f"{r[c]:.1f}" if isinstance(r[c], float) else str(r[c])
+                                                      for c in cols) + " |" for r in rows]
+        (out / "table.md").write_text("\n".join(lines) + "\n")
+        print((out / "table.md").read_text())
+        return 0
     if args.video:
         video = Path(args.video)
         if not video.is_file():
@@ -330,10 +371,14 @@ def _run_cli(args) -> int:
     for p, what in ((lib, "motion library"), (split, "test split file")):
         if not p.is_file():
             raise SystemExit(f"{what} not found: {p}")
-    clips = test_clips(lib, split, args.clip_len, args.max_clips)
+    contents = [c for c in (args.contents or "").split(",") if c]
+    clips = test_clips(lib, split, args.clip_len, args.max_clips, contents or None)
+    if not clips:
+        raise SystemExit(f"no test clips of {args.clip_len} frames" + (f" with content {contents}" if contents else ""))
     rows, ms = run_synthetic(clips, methods, ctx, args.camera_seed)
     summary = summarise(rows)
-    md = write_outputs(summary, rows, out, f"Quality benchmark: test split, {len(clips)} clips of {args.clip_len} frames, "
+    subset = f" ({','.join(contents)})" if contents else ""
+    md = write_outputs(summary, rows, out, f"Quality benchmark: test split{subset}, {len(clips)} clips of {args.clip_len} frames, "
                        f"camera seed {args.camera_seed}", extra={"ms_per_frame": ms})
     print(md.read_text())
     print(f"wrote {out}/table.md, table.csv, chart.png, per_clip.csv")
@@ -350,10 +395,15 @@ def register(sub) -> None:
     q.add_argument("--clip-len", type=int, default=100)
     q.add_argument("--max-clips", type=int, default=None, help="evenly spaced subset of the test clips")
     q.add_argument("--camera-seed", type=int, default=CAMERA_SEED)
+    q.add_argument("--contents", default=None, help="comma list of content prefixes to keep (e.g. walk)")
     q.add_argument("--encoder", default=None, help=f"encoder bundle folder (default {DEFAULT_ENCODER})")
     q.add_argument("--kin-config", default=None, help="kin TOML (default: the shipped tuned one)")
+    q.add_argument("--teacher", default=None, help="teacher bundle of the track row (default policies/teacher)")
+    q.add_argument("--student", default=None, help="student bundle of the v2a rows (default policies/default)")
     q.add_argument("--video", default=None, help="real-video mode (no ground truth)")
     q.add_argument("--video-encoder", action="store_true", help="real-video mode: Kin with the encoder")
+    q.add_argument("--video-modes", default=None, help="real-video mode through the whole pipeline, once per mode "
+                   "(e.g. kinematic,track,v2a): fall resets, FS/HV/penetration, reprojection of the avatar's sites")
     q.add_argument("--hfov", type=float, default=60.0, help="real-video mode: guessed horizontal FOV")
     q.add_argument("--out", default="runs/bench_quality")
     q.set_defaults(func=_run_cli)
