@@ -66,8 +66,18 @@ class Outputs:
             self.close()
             raise PipelineError(str(exc)) from None
 
-    def tick(self, frame, pose, cam, kin, qpos, bpos, bquat, sites, person, flags, mode_code, fresh) -> None:
+    def command(self, qpos, bpos, bquat, person, flags) -> None:
+        """The tick's pose to what acts on it (rig, VMC stream): right after the sim step, before bookkeeping."""
         t = self.pipe._tick_index * self.pipe.dt
+        if self.vmc is not None:
+            self.vmc.send(bpos, bquat, t)
+        if self.rig is not None:
+            from physhmr.drivers.retarget import HumanoidFrame
+            self.rig.update(HumanoidFrame(qpos[HINGE_QPOS], bpos, bquat, t, holding=not person,
+                                          resetting=bool(flags & (recmod.FLAG_RESET | recmod.FLAG_BLENDING))))
+
+    def tick(self, frame, pose, cam, kin, qpos, bpos, bquat, sites, person, flags, mode_code, fresh) -> None:
+        """Recording (after :meth:`command`)."""
         if self.recorder is not None:
             nan = np.nan
             self.recorder.append(
@@ -79,12 +89,6 @@ class Outputs:
                 kin_hinges=kin.hinges if kin else np.full(sk.NUM_HINGES, nan), mode=mode_code, flags=flags,
                 camera_K=cam.K if cam else np.full((3, 3), nan), camera_T=cam.T_hat_c2w if cam else np.full((4, 4), nan),
                 image_size=(frame.image.shape[1], frame.image.shape[0]))
-        if self.vmc is not None:
-            self.vmc.send(bpos, bquat, t)
-        if self.rig is not None:
-            from physhmr.drivers.retarget import HumanoidFrame
-            self.rig.update(HumanoidFrame(qpos[HINGE_QPOS], bpos, bquat, t, holding=not person,
-                                          resetting=bool(flags & (recmod.FLAG_RESET | recmod.FLAG_BLENDING))))
 
     def render(self, frame, pose, cam, qpos, sites, person, deadline) -> None:
         if self.video is None and self.viewer is None:

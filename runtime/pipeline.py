@@ -62,10 +62,9 @@ from physhmr.sim.physics_spec import PHYSICS_SPEC
 log = logging.getLogger("physhmr.runtime")
 
 MODES = ("auto", "v2a", "track", "kinematic")
-PHASE_GAIN = 0.5
-"""Real time: fraction of a fresh result's waiting time by which the 30 Hz schedule is moved earlier."""
-PHASE_MARGIN_S = 0.002
-"""Real time: waiting this long for the next slot is fine (no phase correction)."""
+SKIP_WAITED_S = 0.002
+"""Real time: a pose result that waited longer than this for its tick is dropped for its successor when
+that one is due before the tick's window closes (see ``_run_realtime``)."""
 
 
 class PipelineError(RuntimeError):
@@ -130,6 +129,9 @@ class PipelineConfig:
     """Progress bar (replay) / status line (real time)."""
     status_every_s: float = 1.0
     """Status line refresh period."""
+    tick_window: float = 0.5
+    """Real time: a tick runs as soon as a new pose result is there, within this fraction of a period of its
+    30 Hz slot (and at least 1 - this after the previous tick); 0: strictly on the 30 Hz slots."""
 
 
 def load_config(path: str | Path, base: PipelineConfig | None = None) -> PipelineConfig:
@@ -263,6 +265,11 @@ class Latest:
                 self.drops += 1
             self._item, self._fresh = item, True
             self._cv.notify_all()
+
+    def count_drop(self) -> None:
+        """An item taken but superseded before use."""
+        with self._cv:
+            self.drops += 1
 
     def close(self) -> None:
         with self._cv:
@@ -456,8 +463,11 @@ class Pipeline:
             for frame in self.source:
                 if self._stop.is_set():
                     break
-                slot.put((frame, time.monotonic()))
                 n += 1
+                # a slot resampling filled by repeating the last frame brings nothing new: a tick without a
+                # new result reuses the last one anyway, and the pose stage stays free for the next frame
+                if not frame.repeated:
+                    slot.put((frame, frame.wall if frame.wall is not None else time.monotonic()))
                 if self.cfg.max_frames and n >= self.cfg.max_frames:
                     break
         except BaseException as exc:
@@ -466,6 +476,7 @@ class Pipeline:
             slot.close()
 
     def _pose_worker(self, frames: Latest, out: Latest) -> None:
+        last_done = None
         try:
             while not self._stop.is_set():
                 item, fresh = frames.get(0.1)
@@ -476,7 +487,12 @@ class Pipeline:
                 frame, cap = item
                 t0 = time.perf_counter()
                 pose = self.pose_stage.process(frame)
-                out.put(Item(frame, pose, cap, (time.perf_counter() - t0) * 1e3, time.monotonic()))
+                done = time.monotonic()
+                out.put(Item(frame, pose, cap, (time.perf_counter() - t0) * 1e3, done))
+                if last_done is not None and done - last_done < 0.5:  # the interval between results (EMA)
+                    dt = done - last_done
+                    self._result_dt = dt if self._result_dt is None else self._result_dt + 0.1 * (dt - self._result_dt)
+                last_done = done
         except BaseException as exc:
             self._producer_error = exc
         finally:
@@ -534,6 +550,9 @@ class Pipeline:
                 bar.close()
 
     def _run_realtime(self) -> None:
+        warmup = getattr(self.pose_stage, "warmup", None)
+        if warmup is not None:  # before the source starts: the first frame would otherwise take several times longer
+            warmup()
         frames, results = Latest(), Latest()
         cap = threading.Thread(target=self._capture, args=(frames,), name="physhmr-capture", daemon=True)
         pw = threading.Thread(target=self._pose_worker, args=(frames, results), name="physhmr-pose", daemon=True)
@@ -541,10 +560,19 @@ class Pipeline:
         pw.start()
         self._frames_slot, self._results_slot = frames, results
         period = self.dt
+        # tick k belongs to the slot t0 + k * period; it runs when a new pose result arrives inside the slot's
+        # window (+- win), at least `gap` after the previous tick, or at the window's end with the last result.
+        # The rate stays exactly 30 Hz (each tick within win of its slot) while a result does not wait for a
+        # fixed slot: a source whose phase drifts against the schedule (a 29.97 fps camera, a file at 29.83)
+        # or a pose stage of varying time would otherwise make results wait up to a whole period.
+        self._result_dt = None
+        win = min(max(float(self.cfg.tick_window), 0.0), 0.5) * period
+        gap = period - win
         bar = self._bar(None)
         last: Item | None = None
         t0 = None
         k = 0
+        prev_start = 0.0
         try:
             while True:
                 if t0 is None:  # wait for the first pose result; the schedule starts there
@@ -553,35 +581,40 @@ class Pipeline:
                         if results.closed:
                             break
                         continue
-                    t0 = t_nominal = time.monotonic()
-                    phase = 0.0
+                    t0 = time.monotonic()
                 else:
                     slot = t0 + k * period
-                    wait = slot - time.monotonic()
+                    opens, closes = max(slot - win, prev_start + gap), slot + win
+                    wait = opens - time.monotonic()
                     if wait > 0:
                         time.sleep(wait)
-                    item, fresh = results.get(0.0)
+                    item, fresh = results.get(max(0.0, closes - time.monotonic()))
+                    rdt = self._result_dt
+                    if fresh and rdt is not None and time.monotonic() - item.done_wall > SKIP_WAITED_S \
+                            and item.done_wall + rdt < closes - SKIP_WAITED_S:
+                        # this result waited for the window to open (the source runs faster than 30 Hz, or the
+                        # schedule started out of phase): its successor is due inside the window and will not
+                        # wait; taking it moves the ticks back in phase with the results (one result dropped)
+                        nxt, f2 = results.get(max(0.0, closes - time.monotonic()))
+                        if f2:
+                            item = nxt
+                            results.count_drop()
                     if not fresh:
                         if results.closed:
                             break
                         item = last
-                slot = t0 + k * period
                 last = item
-                if fresh:  # phase lock: slots move to just after results arrive, within one period of
-                    waited = slot - item.done_wall  # the nominal schedule (so the rate stays exactly 30 Hz)
-                    if waited > PHASE_MARGIN_S:
-                        phase = max(phase - PHASE_GAIN * (waited - PHASE_MARGIN_S), -period)
-                        t0 = t_nominal + phase
-                self._tick(item, fresh, time.monotonic(), slot + period)
+                start = prev_start = time.monotonic()
+                self._tick(item, fresh, start, start + period)
                 end = time.monotonic()
-                if end > slot + period:
+                if end > start + period:
                     self.summary.overruns += 1
-                behind = int((end - slot) // period)
-                if behind > 1:  # jump the schedule: latency never accumulates
-                    self.summary.schedule_skips += behind - 1
+                k += 1
+                # the next tick's window closed already: jump the schedule (latency never accumulates)
+                behind = int((end - (t0 + k * period) - win) // period) + 1
+                if behind > 0:
+                    self.summary.schedule_skips += behind
                     k += behind
-                else:
-                    k += 1
                 if bar is not None:
                     bar.update(1)
                     self._bar_status(bar)
@@ -730,13 +763,15 @@ class Pipeline:
             bpos, bquat, sites = bp[0], bq[0], st[0]
             flags |= recmod.FLAG_BLENDING
             self._out_blend = (pre, left - 1) if left > 1 else None
+        # the command: the rig / pose stream get this tick's pose first; bookkeeping follows
+        t0 = tp()
+        self.outputs.command(qpos, bpos, bquat, person, flags)
         t_cmd = time.monotonic()
         if fresh:
             c2c = (t_cmd - item.capture_wall) * 1e3
             self.stats.add("capture_to_command", c2c)
             self.c2c.append(c2c)
         # outputs
-        t0 = tp()
         plaus = self.meter.update(bpos)
         self.outputs.tick(frame, pose, cam, self._kin, qpos, bpos, bquat, sites, person, flags, mode_code, fresh)
         self.stats.add("output", (tp() - t0) * 1e3)

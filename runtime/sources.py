@@ -56,6 +56,9 @@ class Frame:
     """Synthetic sources: exact 2D keypoints (S, 2) of the named sites."""
     keypoints_visible: np.ndarray | None = None
     """Synthetic sources: (S,) bool, site in front of the camera and inside the image."""
+    wall: float | None = None
+    """When the source delivered the frame (``time.monotonic()``): for paced files the moment the frame is
+    due (or, if decoding ran late, when it was ready), for cameras when the read returned; None otherwise."""
 
 
 class Source(ABC):
@@ -94,9 +97,12 @@ class Source(ABC):
         for f in frames:
             if start_wall is None:
                 start_wall, start_ts = time.monotonic(), f.timestamp
-            delay = start_wall + (f.timestamp - start_ts) - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            due = start_wall + (f.timestamp - start_ts)
+            now = time.monotonic()
+            if due > now:
+                time.sleep(due - now)
+            # delivered when due, or when it was ready if decoding ran late (a repeat is due with its original)
+            f.wall = max(due, now)
             yield f
 
 
@@ -124,7 +130,7 @@ def resample(frames: Iterator[Frame], fps: float) -> Iterator[Frame]:
 
 def _slot(f: Frame, slot: int, repeated: bool) -> Frame:
     return Frame(f.image, f.timestamp, slot, f.K, f.imu_rotation, f.source_index, repeated,
-                 f.keypoints_px, f.keypoints_visible)
+                 f.keypoints_px, f.keypoints_visible, f.wall)
 
 
 def _check_image(img: np.ndarray | None, what: str, size: tuple[int, int] | None) -> np.ndarray:
@@ -238,7 +244,7 @@ class WebcamSource(Source):
                     t_start = now
                 img = _check_image(img, f"webcam {self.index} frame {i}", size)
                 size = (img.shape[1], img.shape[0])
-                yield Frame(img, now - t_start, i, self.K, None, source_index=i)
+                yield Frame(img, now - t_start, i, self.K, None, source_index=i, wall=now)
                 i += 1
         finally:
             self.close()

@@ -60,6 +60,13 @@ class BlazePoseStage:
     def process(self, frame: Frame) -> PoseResult:
         return self.estimator.process(frame.image, frame.timestamp)
 
+    def warmup(self) -> None:
+        """Run both models once on blank inputs (onnxruntime's first run allocates and is several times
+        slower); the tracking state is untouched."""
+        e = self.estimator
+        e.detector(np.zeros_like(e._det_buf))
+        e.landmarker(np.zeros_like(e._lm_buf))
+
 
 class SyntheticPoseStage:
     """The exact pose of a synthetic source: its projected sites as landmarks, confidence 1 where
