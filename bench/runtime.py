@@ -46,6 +46,25 @@ def cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def busy_cores_s() -> float:
+    """CPU seconds all processes of the machine spent busy so far (/proc/stat)."""
+    with open("/proc/stat") as f:
+        v = [int(x) for x in f.readline().split()[1:]]
+    return (sum(v) - v[3] - v[4]) / os.sysconf("SC_CLK_TCK")
+
+
+class OtherLoad:
+    """Cores that other processes kept busy while a part ran (the machine state of its figures)."""
+
+    def __enter__(self):
+        self.b0, self.c0, self.t0 = busy_cores_s(), cpu_s(), time.monotonic()
+        return self
+
+    def __exit__(self, *exc):
+        wall = time.monotonic() - self.t0
+        self.cores = max(0.0, (busy_cores_s() - self.b0) - (cpu_s() - self.c0)) / wall
+
+
 def mlp_teacher_bundle(folder: Path) -> Path:
     """A teacher-shaped bundle (934-512-256-69, SiLU, random weights) for timing only."""
     import onnx
@@ -116,9 +135,10 @@ def run_video(video: Path, frames: int, realtime: bool, teacher: Path | None) ->
     cfg = PipelineConfig(mode="track" if teacher else "kinematic", teacher=str(teacher) if teacher else None,
                          max_frames=frames, realtime=realtime, progress=False)
     c0, t0 = cpu_s(), time.monotonic()
-    s = Pipeline(open_source(str(video), cfg), cfg).run()
+    with OtherLoad() as other:
+        s = Pipeline(open_source(str(video), cfg), cfg).run()
     wall = time.monotonic() - t0
-    return {"summary": s.to_dict(), "cpu_cores": (cpu_s() - c0) / wall, "wall_s": wall}
+    return {"summary": s.to_dict(), "cpu_cores": (cpu_s() - c0) / wall, "wall_s": wall, "other_cores": other.cores}
 
 
 def main(argv=None) -> int:
@@ -152,7 +172,8 @@ def main(argv=None) -> int:
             out[key] = r
             s = r["summary"]
             lat = s["latency_ms"]
-            print(f"\n## {key}: {s['ticks']} ticks, {s['fps']:.1f} ticks/s, {r['cpu_cores']:.2f} cores busy, mode {s['mode']}")
+            print(f"\n## {key}: {s['ticks']} ticks, {s['fps']:.1f} ticks/s, {r['cpu_cores']:.2f} cores busy "
+                  f"(other processes {r['other_cores']:.2f}), mode {s['mode']}")
             print("| stage | p50 ms | p99 ms |\n|---|---:|---:|")
             for k, v in lat.items():
                 print(f"| {k} | {v['p50']:.2f} | {v['p99']:.2f} |")
@@ -168,11 +189,15 @@ def main(argv=None) -> int:
         opened, _ = synthetic_opened(procedural.wave(6.0))
         opened.source.realtime = True
         opened.pose_stage = FixedDelayPose(opened.pose_stage, args.pose_ms / 1e3)
-        s = Pipeline(opened, PipelineConfig(mode="track", teacher=str(teacher), realtime=True, progress=False)).run()
-        out["realtime_fixed_pose"] = s.to_dict()
+        with OtherLoad() as other:
+            s = Pipeline(opened, PipelineConfig(mode="track", teacher=str(teacher), realtime=True, progress=False)).run()
+        out["realtime_fixed_pose"] = s.to_dict() | {"other_cores": other.cores}
         c = s.capture_to_command_ms
+        w = s.latency_ms.get("wait", {})
         print(f"\n## real time, synthetic, pose stage {args.pose_ms:g} ms: {s.fps:.1f} ticks/s, capture->command "
-              f"p50 {c['p50']:.1f} p99 {c['p99']:.1f} ms, drops {s.drops_capture}, overruns {s.overruns}")
+              f"p50 {c['p50']:.1f} p99 {c['p99']:.1f} ms (result waits for its tick p50 {w.get('p50', float('nan')):.1f} "
+              f"p99 {w.get('p99', float('nan')):.1f} ms), drops {s.drops_capture}, overruns {s.overruns} "
+              f"(other processes {other.cores:.2f} cores)")
 
     # sim + policy per tick (track mode, synthetic walk)
     if not args.only_memory:

@@ -688,6 +688,8 @@ class Pipeline:
         if fresh:
             s.frames += 1
             self.stats.add("pose", item.pose_ms)
+            if item.done_wall:  # real time: how long the result waited for its tick
+                self.stats.add("wait", (t_tick - item.done_wall) * 1e3)
         age_ms = (t_tick - item.capture_wall) * 1e3
         # camera
         t0 = tp()

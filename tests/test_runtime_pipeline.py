@@ -340,3 +340,32 @@ def test_person_found_far_away_teleports_instead_of_walking(tmp_path, wave, teac
     assert (rec["flags"][1:4] & recmod.FLAG_BLENDING).all()
     d = np.linalg.norm(rec["body_pos"][6:, 0, :2] - far.root_pos[6:rec["body_pos"].shape[0], :2], axis=1)
     assert d.max() < 0.1
+
+
+class FixedPose:
+    """A pose stage taking a fixed time."""
+
+    def __init__(self, inner, delay_s):
+        self.inner, self.delay_s = inner, delay_s
+
+    def process(self, frame):
+        t_end = time.perf_counter() + self.delay_s
+        r = self.inner.process(frame)
+        time.sleep(max(0.0, t_end - time.perf_counter()))
+        return r
+
+
+@pytest.mark.parametrize("rate,fps", [(28.0, 30.0), (31.0, None)])
+def test_realtime_ticks_follow_results_of_a_drifting_source(wave, rate, fps):
+    """A source slower (28 Hz) or faster (31 Hz) than the 30 Hz loop: pose results do not wait for a fixed
+    slot (on a rigid 30 Hz schedule the waits sweep 0..33 ms, median ~16 ms), while the loop keeps its rate."""
+    from physhmr.runtime.sources import SyntheticSource
+    opened, src = synthetic(wave, realtime=True)
+    opened.source = SyntheticSource(src.site_positions, src.site_names, src.camera, rate=rate, fps=fps, realtime=True)
+    opened.pose_stage = FixedPose(opened.pose_stage, 0.008)
+    opened.pose_stage.inner.source = opened.source
+    s = _run(opened, mode="kinematic", realtime=True)
+    wait = s.latency_ms["wait"]
+    assert wait["p50"] < 5.0, wait  # generous: a loaded machine delays wake-ups by a few ms
+    duration = wave.num_frames / rate
+    assert s.ticks >= 0.8 * 30 * duration and s.ticks <= 30 * duration + 3 and s.error == ""
