@@ -12,10 +12,11 @@ Timing modes
     producer thread decodes and runs the pose stage one frame ahead of the control tick (both
     cores work: onnxruntime releases the GIL), so the output is bit-for-bit deterministic.
   * real time (live sources, ``realtime=True``): a capture thread keeps only the newest frame, a
-    pose worker keeps only its newest result, the control loop ticks on a 30 Hz wall-clock
-    schedule; stale frames are dropped and counted, a tick that ends past its deadline is an
-    overrun, and when the loop falls more than a tick behind the schedule jumps ahead (latency
-    never accumulates).  Rendering is the first thing dropped when a tick has no slack.
+    pose worker keeps only its newest result, the control loop ticks once per 30 Hz wall-clock slot,
+    each tick as soon as a new result is there within half a period of its slot (``tick_window``);
+    stale frames are dropped and counted, a tick lasting more than a period is an overrun, and when
+    the loop falls behind the schedule jumps ahead (latency never accumulates).  Rendering is the
+    first thing dropped when a tick has no slack.
 
 Policy modes: ``kinematic`` (the avatar is the Kin pose, no physics), ``track`` (the teacher tracks
 Kin with a causally extrapolated t+1 reference), ``v2a`` (the student bundle), ``auto`` (the best
@@ -32,6 +33,7 @@ any model output skips the tick: counted, logged, the avatar holds its last PD t
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import threading
 import time
@@ -107,8 +109,9 @@ class PipelineConfig:
     """Overlay height in pixels."""
     view: bool = False
     """MuJoCo passive viewer (needs a display)."""
-    pose_threads: int = 1
-    """onnxruntime threads of each pose model."""
+    pose_threads: int = 0
+    """onnxruntime threads of each pose model; 0: two in real time (the pose stage runs while the tick waits
+    for its result, so it can have both cores), one in replay (there it overlaps the tick)."""
     policy_threads: int = 1
     """onnxruntime threads of the policy."""
     kin_encoder: bool = True
@@ -351,7 +354,8 @@ class Pipeline:
         self.source = opened.source
         self.fps = PHYSICS_SPEC.control_hz
         self.dt = PHYSICS_SPEC.control_dt
-        self.pose_stage = pose_stage or opened.pose_stage or BlazePoseStage(cfg.pose_threads, cfg.mirror)
+        pose_threads = cfg.pose_threads or (min(2, os.cpu_count() or 1) if cfg.realtime else 1)
+        self.pose_stage = pose_stage or opened.pose_stage or BlazePoseStage(pose_threads, cfg.mirror)
         self.camera = CameraStage(CameraStageConfig(Path(cfg.calib) if cfg.calib else None, cfg.hfov_deg,
                                                     cfg.camera_frames, camera_height_m=cfg.camera_height_m),
                                   fixed=opened.camera)
