@@ -565,7 +565,8 @@ class Pipeline:
         self._frames_slot, self._results_slot = frames, results
         period = self.dt
         # tick k belongs to the slot t0 + k * period; it runs when a new pose result arrives inside the slot's
-        # window (+- win), at least `gap` after the previous tick, or at the window's end with the last result.
+        # window (+- win), at least `gap` after the previous tick if that one had a new result, or at the
+        # window's end with the last result (and then the next result need not wait for `gap`).
         # The rate stays exactly 30 Hz (each tick within win of its slot) while a result does not wait for a
         # fixed slot: a source whose phase drifts against the schedule (a 29.97 fps camera, a file at 29.83)
         # or a pose stage of varying time would otherwise make results wait up to a whole period.
@@ -576,7 +577,7 @@ class Pipeline:
         last: Item | None = None
         t0 = None
         k = 0
-        prev_start = 0.0
+        prev_start, prev_fresh = 0.0, True
         try:
             while True:
                 if t0 is None:  # wait for the first pose result; the schedule starts there
@@ -588,7 +589,7 @@ class Pipeline:
                     t0 = time.monotonic()
                 else:
                     slot = t0 + k * period
-                    opens, closes = max(slot - win, prev_start + gap), slot + win
+                    opens, closes = max(slot - win, prev_start + (gap if prev_fresh else 0.0)), slot + win
                     wait = opens - time.monotonic()
                     if wait > 0:
                         time.sleep(wait)
@@ -607,7 +608,7 @@ class Pipeline:
                         if results.closed:
                             break
                         item = last
-                last = item
+                last, prev_fresh = item, fresh
                 start = prev_start = time.monotonic()
                 self._tick(item, fresh, start, start + period)
                 end = time.monotonic()
