@@ -78,10 +78,16 @@ def test_resample_irregular_timestamps_and_backwards():
 def test_realtime_pacing(tmp_path):
     src = VideoFileSource(write_video(tmp_path / "p.avi", 9), realtime=True)
     t0 = time.monotonic()
-    n = sum(1 for _ in src)
+    walls = []
+    for f in src:
+        walls.append(f.wall)
+        assert f.wall <= time.monotonic()  # stamped when delivered (due), never later than it is handed over
     elapsed = time.monotonic() - t0
-    assert n == 9
+    assert len(walls) == 9
     assert 8 / 30 - 0.01 <= elapsed < 8 / 30 + 0.5  # paced, not free-running (and CI may be loaded)
+    # the delivery stamps are the frames' due times (or later, where decoding ran late)
+    due = walls[0] + np.arange(9) / src.source_fps
+    assert np.all(np.diff(walls) >= 0) and np.all(np.asarray(walls) >= due - 1e-6), (walls, due)
 
 
 def test_bad_video_inputs_are_named(tmp_path):
