@@ -36,7 +36,7 @@ class Outputs:
                         "student": str(pipe.student.bundle.folder) if pipe.student else None,
                         "teacher": str(pipe.teacher.bundle.folder) if pipe.teacher else None,
                         "mirror": cfg.mirror, "started": time.strftime("%Y-%m-%dT%H:%M:%S")}
-                self.recorder = recmod.Recorder(cfg.record, meta, pipe.fps)
+                self.recorder = recmod.Recorder(cfg.record, meta, pipe.fps, background=cfg.realtime)
             if cfg.telemetry:
                 self.telemetry = TelemetryWriter(cfg.telemetry)
             if cfg.vmc:

@@ -12,8 +12,9 @@ cheap and memory stays flat however long the run.
 
 Rows are buffered and flushed as a new chunk at least every ``flush_s`` seconds of simulated time
 (1 s by default): the zip is reopened in append mode, the chunk's members written, the central
-directory rewritten and the file fsynced.  A crash or an unplugged camera therefore loses at
-most the unflushed second.  Should the process die while a chunk is being appended (the central
+directory rewritten and the file fsynced (with ``background=True``, as the real-time loop uses it, by a
+writer thread: the fsync then never holds up a tick).  A crash or an unplugged camera therefore loses at
+most the unflushed second (and the chunk being written).  Should the process die while a chunk is being appended (the central
 directory is then partly overwritten), :func:`load_recording` falls back to scanning the local
 file headers, which recovers every chunk written completely before.
 
@@ -25,7 +26,9 @@ from __future__ import annotations
 import io
 import json
 import os
+import queue
 import struct
+import threading
 import zipfile
 import zlib
 from dataclasses import dataclass, field
@@ -91,7 +94,8 @@ def _npy_bytes(a: np.ndarray) -> bytes:
 class Recorder:
     """Appends per-tick rows; flushes a chunk every ``flush_s`` of simulated time and on close."""
 
-    def __init__(self, path: str | Path, meta: dict, fps: float = 30.0, flush_s: float = 1.0):
+    def __init__(self, path: str | Path, meta: dict, fps: float = 30.0, flush_s: float = 1.0,
+                 background: bool = False):
         self.path = Path(path)
         if self.path.suffix.lower() != ".npz":
             raise RecordingError(f"{self.path}: a recording must end in .npz")
@@ -110,6 +114,12 @@ class Recorder:
         with zipfile.ZipFile(self.path, "w", zipfile.ZIP_STORED) as zf:
             zf.writestr("meta.npy", _npy_bytes(np.array(json.dumps(self.meta))))
         self._sync()
+        self._queue: queue.Queue | None = None
+        self._error: BaseException | None = None
+        if background:
+            self._queue = queue.Queue()
+            self._writer = threading.Thread(target=self._write_loop, name="physhmr-recorder", daemon=True)
+            self._writer.start()
 
     def _sync(self) -> None:
         fd = os.open(self.path, os.O_RDONLY)
@@ -135,21 +145,58 @@ class Recorder:
             self.flush()
 
     def flush(self) -> None:
+        self._raise()
         if not self._rows["tick"]:
             return
         rows = np.zeros(len(self._rows["tick"]), ROW_DTYPE)
         for k in FIELDS:
             rows[k] = np.stack(self._rows[k])
-        with zipfile.ZipFile(self.path, "a", zipfile.ZIP_STORED) as zf:
-            zf.writestr(f"rows.{self.chunks:05d}.npy", _npy_bytes(rows))
-        self._sync()
+        chunk = self.chunks
         self.chunks += 1
         self._rows = {k: [] for k in FIELDS}
+        if self._queue is not None:
+            self._queue.put((chunk, rows))
+        else:
+            self._write_chunk(chunk, rows)
+
+    def _write_chunk(self, chunk: int, rows: np.ndarray) -> None:
+        with zipfile.ZipFile(self.path, "a", zipfile.ZIP_STORED) as zf:
+            zf.writestr(f"rows.{chunk:05d}.npy", _npy_bytes(rows))
+        self._sync()
+
+    def _write_loop(self) -> None:
+        while True:
+            job = self._queue.get()
+            try:
+                if job is None:
+                    return
+                if self._error is None:
+                    self._write_chunk(*job)
+            except BaseException as exc:  # raised in the loop's thread at the next flush / close
+                self._error = exc
+            finally:
+                self._queue.task_done()
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            err, self._error = self._error, None
+            raise RecordingError(f"{self.path}: writing a chunk failed: {err}") from err
+
+    def drain(self) -> None:
+        """Wait until every flushed chunk is on disk (background mode)."""
+        if self._queue is not None:
+            self._queue.join()
+        self._raise()
 
     def close(self, summary: dict | None = None) -> None:
         if self.closed:
             return
         self.flush()
+        if self._queue is not None:
+            self._queue.put(None)
+            self._writer.join()
+            self._queue = None
+            self._raise()
         with zipfile.ZipFile(self.path, "a", zipfile.ZIP_STORED) as zf:
             zf.writestr("summary.npy", _npy_bytes(np.array(json.dumps(summary or {}, default=float))))
         self._sync()

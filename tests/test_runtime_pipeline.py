@@ -187,6 +187,26 @@ def test_recording_survives_a_crash(tmp_path):
     assert rec2.recovered and len(rec2) == 60
 
 
+def test_recording_background_writer(tmp_path):
+    """Real time writes chunks from a writer thread (an fsync never holds up a tick): the same file."""
+    rows = []
+    for background in (False, True):
+        path = tmp_path / f"bg{background}.npz"
+        r = recmod.Recorder(path, {"source": "test"}, fps=30.0, background=background)
+        row = {k: np.zeros(shape, dtype) for k, (shape, dtype) in recmod.FIELDS.items()}
+        for t in range(75):
+            row["tick"] = t
+            r.append(**row)
+        r.drain()
+        assert len(load_recording(path)) == 60  # flushed chunks are on disk before close
+        r.close({"ticks": 75})
+        rec = load_recording(path)
+        assert rec.summary == {"ticks": 75}
+        rows.append(rec["tick"])
+    np.testing.assert_array_equal(rows[0], np.arange(75))
+    np.testing.assert_array_equal(rows[1], rows[0])
+
+
 def test_replay_of_a_recording_through_the_loop(tmp_path, wave):
     opened, _ = synthetic(wave)
     _run(opened, mode="kinematic", record=str(tmp_path / "a.npz"))
