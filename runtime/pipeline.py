@@ -553,10 +553,27 @@ class Pipeline:
             if bar is not None:
                 bar.close()
 
-    def _run_realtime(self) -> None:
+    def _warmup(self) -> None:
+        """Run every model once on blank inputs before the source starts: onnxruntime's first run of a session
+        allocates and takes several times longer (the first frame's latency).  No state is touched."""
         warmup = getattr(self.pose_stage, "warmup", None)
-        if warmup is not None:  # before the source starts: the first frame would otherwise take several times longer
+        if warmup is not None:
             warmup()
+        dtypes = {"tensor(float)": np.float32, "tensor(double)": np.float64, "tensor(int64)": np.int64,
+                  "tensor(int32)": np.int32, "tensor(bool)": np.bool_}
+        for obj in (self.teacher, self.student, self.encoder):
+            sess = getattr(obj, "session", None)
+            if sess is None or not hasattr(sess, "get_inputs"):
+                continue
+            try:
+                feeds = {i.name: np.zeros([d if isinstance(d, int) and d > 0 else 1 for d in i.shape],
+                                          dtypes.get(i.type, np.float32)) for i in sess.get_inputs()}
+                sess.run(None, feeds)
+            except Exception as exc:  # noqa: BLE001 - best effort: the first tick is merely slower
+                log.debug("warm-up of %s skipped: %s", type(obj).__name__, exc)
+
+    def _run_realtime(self) -> None:
+        self._warmup()
         frames, results = Latest(), Latest()
         cap = threading.Thread(target=self._capture, args=(frames,), name="physhmr-capture", daemon=True)
         pw = threading.Thread(target=self._pose_worker, args=(frames, results), name="physhmr-pose", daemon=True)
