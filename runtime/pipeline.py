@@ -514,6 +514,8 @@ class Pipeline:
             self.source.close()
             raise
         self._init_state()
+        if cfg.realtime:
+            self._warmup()  # like loading the models: before the clock and the source start
         t_start = time.monotonic()
         interrupted = None
         try:
@@ -557,8 +559,11 @@ class Pipeline:
         """Run every model once on blank inputs before the source starts: onnxruntime's first run of a session
         allocates and takes several times longer (the first frame's latency).  No state is touched."""
         warmup = getattr(self.pose_stage, "warmup", None)
-        if warmup is not None:
-            warmup()
+        try:
+            if warmup is not None:
+                warmup()
+        except Exception as exc:  # noqa: BLE001 - best effort: a broken stage fails on the first frame instead
+            log.debug("warm-up of the pose stage skipped: %s", exc)
         dtypes = {"tensor(float)": np.float32, "tensor(double)": np.float64, "tensor(int64)": np.int64,
                   "tensor(int32)": np.int32, "tensor(bool)": np.bool_}
         for obj in (self.teacher, self.student, self.encoder):
@@ -573,7 +578,6 @@ class Pipeline:
                 log.debug("warm-up of %s skipped: %s", type(obj).__name__, exc)
 
     def _run_realtime(self) -> None:
-        self._warmup()
         frames, results = Latest(), Latest()
         cap = threading.Thread(target=self._capture, args=(frames,), name="physhmr-capture", daemon=True)
         pw = threading.Thread(target=self._pose_worker, args=(frames, results), name="physhmr-pose", daemon=True)
