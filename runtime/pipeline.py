@@ -134,7 +134,8 @@ class PipelineConfig:
     """Status line refresh period."""
     tick_window: float = 0.5
     """Real time: a tick runs as soon as a new pose result is there, within this fraction of a period of its
-    30 Hz slot (and at least 1 - this after the previous tick); 0: strictly on the 30 Hz slots."""
+    30 Hz slot (and at least 1 - this after the previous tick if that one had a new result); 0: strictly on
+    the 30 Hz slots."""
 
 
 def load_config(path: str | Path, base: PipelineConfig | None = None) -> PipelineConfig:
@@ -578,6 +579,7 @@ class Pipeline:
                 log.debug("warm-up of %s skipped: %s", type(obj).__name__, exc)
 
     def _run_realtime(self) -> None:
+        self._result_dt: float | None = None  # the interval between pose results (the pose worker's EMA)
         frames, results = Latest(), Latest()
         cap = threading.Thread(target=self._capture, args=(frames,), name="physhmr-capture", daemon=True)
         pw = threading.Thread(target=self._pose_worker, args=(frames, results), name="physhmr-pose", daemon=True)
@@ -591,7 +593,6 @@ class Pipeline:
         # The rate stays exactly 30 Hz (each tick within win of its slot) while a result does not wait for a
         # fixed slot: a source whose phase drifts against the schedule (a 29.97 fps camera, a file at 29.83)
         # or a pose stage of varying time would otherwise make results wait up to a whole period.
-        self._result_dt = None
         win = min(max(float(self.cfg.tick_window), 0.0), 0.5) * period
         gap = period - win
         bar = self._bar(None)
