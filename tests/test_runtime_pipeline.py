@@ -187,6 +187,26 @@ def test_recording_survives_a_crash(tmp_path):
     assert rec2.recovered and len(rec2) == 60
 
 
+def test_recording_background_writer(tmp_path):
+    """Real time writes chunks from a writer thread (an fsync never holds up a tick): the same file."""
+    rows = []
+    for background in (False, True):
+        path = tmp_path / f"bg{background}.npz"
+        r = recmod.Recorder(path, {"source": "test"}, fps=30.0, background=background)
+        row = {k: np.zeros(shape, dtype) for k, (shape, dtype) in recmod.FIELDS.items()}
+        for t in range(75):
+            row["tick"] = t
+            r.append(**row)
+        r.drain()
+        assert len(load_recording(path)) == 60  # flushed chunks are on disk before close
+        r.close({"ticks": 75})
+        rec = load_recording(path)
+        assert rec.summary == {"ticks": 75}
+        rows.append(rec["tick"])
+    np.testing.assert_array_equal(rows[0], np.arange(75))
+    np.testing.assert_array_equal(rows[1], rows[0])
+
+
 def test_replay_of_a_recording_through_the_loop(tmp_path, wave):
     opened, _ = synthetic(wave)
     _run(opened, mode="kinematic", record=str(tmp_path / "a.npz"))
@@ -340,3 +360,32 @@ def test_person_found_far_away_teleports_instead_of_walking(tmp_path, wave, teac
     assert (rec["flags"][1:4] & recmod.FLAG_BLENDING).all()
     d = np.linalg.norm(rec["body_pos"][6:, 0, :2] - far.root_pos[6:rec["body_pos"].shape[0], :2], axis=1)
     assert d.max() < 0.1
+
+
+class FixedPose:
+    """A pose stage taking a fixed time."""
+
+    def __init__(self, inner, delay_s):
+        self.inner, self.delay_s = inner, delay_s
+
+    def process(self, frame):
+        t_end = time.perf_counter() + self.delay_s
+        r = self.inner.process(frame)
+        time.sleep(max(0.0, t_end - time.perf_counter()))
+        return r
+
+
+@pytest.mark.parametrize("rate,fps", [(28.0, 30.0), (31.0, None)])
+def test_realtime_ticks_follow_results_of_a_drifting_source(wave, rate, fps):
+    """A source slower (28 Hz) or faster (31 Hz) than the 30 Hz loop: pose results do not wait for a fixed
+    slot (on a rigid 30 Hz schedule the waits sweep 0..33 ms, median ~16 ms), while the loop keeps its rate."""
+    from physhmr.runtime.sources import SyntheticSource
+    opened, src = synthetic(wave, realtime=True)
+    opened.source = SyntheticSource(src.site_positions, src.site_names, src.camera, rate=rate, fps=fps, realtime=True)
+    opened.pose_stage = FixedPose(opened.pose_stage, 0.008)
+    opened.pose_stage.inner.source = opened.source
+    s = _run(opened, mode="kinematic", realtime=True)
+    wait = s.latency_ms["wait"]
+    assert wait["p50"] < 5.0, wait  # generous: a loaded machine delays wake-ups by a few ms
+    duration = wave.num_frames / rate
+    assert s.ticks >= 0.8 * 30 * duration and s.ticks <= 30 * duration + 3 and s.error == ""
