@@ -425,7 +425,10 @@ def test_log_rows_keep_the_files_columns(tmp_path):
 
     from physhmr.training.runner import RunnerBase
 
-    r = RunnerBase()
+    class LogOnly(RunnerBase):  # the log writer alone; the abstract training hooks are never called
+        state_dict = load_checkpoint = iterate = None
+
+    r = LogOnly()
     r.rank, r.out = 0, tmp_path
     r.write_log({"iteration": 1, "a": 1.0})
     r.write_log({"iteration": 2, "b": 5.0, "a": 2.0})  # a new column is dropped, never shifts the row

@@ -13,6 +13,7 @@ steps/s, timings, memory).
 from __future__ import annotations
 
 import argparse
+from abc import ABC, abstractmethod
 import csv
 import os
 import random
@@ -98,7 +99,7 @@ class Curriculum:
         return False
 
 
-class RunnerBase:
+class RunnerBase(ABC):
     """What every training runner shares: ranks, seeding, the output folder, the atomic checkpoint,
     the CSV log, seeding a run from a committed checkpoint, and the SIGTERM-safe ``train`` loop with
     a progress bar.  Subclasses provide ``iterate() -> row``, ``state_dict()``, ``load_checkpoint()``
@@ -157,14 +158,17 @@ class RunnerBase:
     def log_path(self) -> Path:
         return self.out / "log.csv"
 
+    @abstractmethod
     def state_dict(self) -> dict:
-        raise NotImplementedError
+        """Everything ``load_checkpoint`` needs to continue the run."""
 
+    @abstractmethod
     def load_checkpoint(self) -> None:
-        raise NotImplementedError
+        """Restore the state written by ``save_checkpoint`` from ``checkpoint_path``."""
 
+    @abstractmethod
     def iterate(self) -> dict:
-        raise NotImplementedError
+        """One training iteration; returns the log row (with ``steps``)."""
 
     def save_checkpoint(self) -> None:
         if self.rank != 0:
