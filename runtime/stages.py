@@ -372,12 +372,17 @@ class StudentPolicy:
     """The visual-to-action student: obs laid out as ``obs_spec.STUDENT`` from named fields;
     absolute actions (target = offset + scale · a)."""
 
-    def __init__(self, bundle: Bundle | str | Path, threads: int = 1):
+    def __init__(self, bundle: Bundle | str | Path, threads: int = 1, guidance: tuple[str, ...] = ("rays",)):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         if self.bundle.kind not in ("student", "encoder"):
             raise BundleError(f"bundle {self.bundle.folder}: kind {self.bundle.kind!r} is not a student bundle")
         if self.bundle.action_mode != "absolute":
             raise BundleError(f"bundle {self.bundle.folder}: student action mode {self.bundle.action_mode!r}, expected 'absolute'")
+        self.guidance = str(self.bundle.manifest.get("guidance", "rays"))
+        if self.guidance not in guidance:
+            raise BundleError(f"bundle {self.bundle.folder}: manifest field 'guidance' is {self.guidance!r}; this consumer "
+                              f"builds {list(guidance)} (the runtime feeds pixel-as-ray guidance; the Table 3 ablation "
+                              f"bundles run in the benchmark harness)")
         self.session = self.bundle.session("policy", threads)
         self.input_name = self.session.get_inputs()[0].name
         self.obs = np.zeros((1, obs_spec.STUDENT.size), np.float32)

@@ -139,6 +139,36 @@ def student_obs(sim: BodyState, sim_sites: np.ndarray, feature: np.ndarray, root
     return np.concatenate([self_obs(sim), feature, quat_to_6d(dtau), rays, rconf], axis=1).astype(np.float32)
 
 
+GUIDANCE_MODES = ("rays", "root3d", "none")
+"""Global guidance in the student observation (paper Table 3): "rays" (pixel-as-ray, the method),
+"root3d" (an explicit 3-D root estimate instead: the rays slot holds its displacement from the simulated
+root in the heading frame, the rest of the slot and the confidences are zero), "none" (rays and
+confidences zeroed)."""
+
+
+def apply_guidance(obs: np.ndarray, mode: str, sim: BodyState | None = None,
+                   root_estimate: np.ndarray | None = None) -> np.ndarray:
+    """``obs`` (N, 540) from :func:`student_obs` with its global guidance replaced as ``mode`` says
+    (a copy; "rays" returns ``obs`` itself).  "root3d" needs ``sim`` and ``root_estimate`` (N, 3): the
+    estimated world root position (the runtime's Kin root from the same frames), observed as
+    R_heading⁻¹ (estimate − simulated root) in rays[0:3]."""
+    if mode not in GUIDANCE_MODES:
+        raise ValueError(f"student guidance must be one of {GUIDANCE_MODES}, got {mode!r}")
+    if mode == "rays":
+        return obs
+    out = np.array(obs, np.float32, copy=True)
+    sl = spec.STUDENT.slices()
+    out[:, sl["rays"]] = 0.0
+    out[:, sl["ray_conf"]] = 0.0
+    if mode == "root3d":
+        if sim is None or root_estimate is None:
+            raise ValueError("apply_guidance: 'root3d' needs the simulated state and the root estimate")
+        est = np.asarray(root_estimate, np.float64).reshape(-1, 3)
+        d = quat_rotate(heading_quat_inv(sim.body_quat[:, 0]), est - sim.body_pos[:, 0])
+        out[:, sl["rays"].start:sl["rays"].start + 3] = d
+    return out
+
+
 def check_layout(group: str, obs: np.ndarray) -> None:
     """Raise ValueError if ``obs`` does not have the size the spec declares for ``group``."""
     size = spec.GROUPS[group].size

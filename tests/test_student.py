@@ -178,7 +178,7 @@ def _env(tmp_path, **student):
     cfg = tiny_cfg(tmp_path, make_teacher_checkpoint(tmp_path / "t.pt", action_scale=0.3, base="pd_ff"), **student)
     cs = clips()
     bank = ReferenceBank.from_clips(cs)
-    streams = StreamCache(cs, CausalEncoder(ENCODER), 2, seed=3)
+    streams = StreamCache(cs, CausalEncoder(ENCODER), 2, seed=3, root_estimate=student.get("guidance") == "root3d")
     env = StudentEnv(bank, cfg.env, cfg.reward, cfg.student, cfg.weights, Teacher(cfg.student.teacher_checkpoint),
                      streams, seed=0)
     return env, bank
@@ -219,6 +219,63 @@ def test_no_global_guidance_zeroes_the_rays(tmp_path):
     assert not o[:, sl["rays"]].any() and not o[:, sl["ray_conf"]].any() and o[:, sl["feature"]].any()
     with pytest.raises(ValueError, match="student.guidance"):
         _env(tmp_path, guidance="sideways")
+
+
+def test_explicit_root_guidance_is_the_heading_frame_displacement():
+    """'root3d' (Table 3's explicit 3-D root): rays[0:3] = R_heading^-1 (estimate - sim root), the rest of the
+    guidance zero; 'rays' leaves the observation as it is; an unknown mode is refused."""
+    from physhmr.sim.observations import apply_guidance
+
+    rng = np.random.default_rng(4)
+    n = 2
+    yaw = np.array([0.0, np.pi / 2])
+    q = np.zeros((n, 24, 4))
+    q[..., 0] = np.cos(yaw / 2)[:, None]
+    q[..., 3] = np.sin(yaw / 2)[:, None]
+    s = BodyState(rng.normal(size=(n, 24, 3)), q, np.zeros((n, 24, 3)), np.zeros((n, 24, 3)))
+    obs = rng.normal(size=(n, obs_spec.STUDENT.size)).astype(np.float32)
+    est = s.body_pos[:, 0] + np.array([1.0, 0.0, 0.2])  # 1 m along world +x, 0.2 m up
+    out = apply_guidance(obs, "root3d", s, est)
+    sl = obs_spec.STUDENT.slices()
+    r = out[:, sl["rays"]]
+    np.testing.assert_allclose(r[0, :3], [1.0, 0.0, 0.2], atol=1e-6)  # heading = world
+    np.testing.assert_allclose(r[1, :3], [0.0, -1.0, 0.2], atol=1e-6)  # facing +y: +x is to the right (-y)
+    assert not r[:, 3:].any() and not out[:, sl["ray_conf"]].any()
+    keep = np.ones(obs.shape[1], bool)
+    keep[sl["rays"]] = keep[sl["ray_conf"]] = False
+    np.testing.assert_array_equal(out[:, keep], obs[:, keep])
+    assert apply_guidance(obs, "rays") is obs
+    with pytest.raises(ValueError, match="root3d"):
+        apply_guidance(obs, "root3d")
+    with pytest.raises(ValueError, match="guidance"):
+        apply_guidance(obs, "sideways")
+
+
+@needs_encoder
+def test_root_estimate_of_the_stream_is_the_runtimes_kin(tmp_path):
+    """The 'root3d' stream input equals Kin run frame by frame with the streaming encoder (as the harness's
+    kin_ticks does), shown delay ticks late; the env observes it in place of the rays."""
+    from physhmr.runtime.encoder import CausalEncoder
+    from physhmr.training import bench_policies as BP
+    from physhmr.training.noise_model import NoiseModel
+    from physhmr.training.student_streams import stream_obs, stream_seed
+    from physhmr.training.synthetic import Noise, make_stream
+
+    clip = procedural.walk(2.0)
+    noise = Noise(model=NoiseModel.load())
+    st = make_stream(clip, np.random.default_rng(stream_seed(clip.name, 0, 11)), noise=noise)
+    so = stream_obs(st, CausalEncoder(ENCODER), root_estimate=True)
+    ks = BP.kin_ticks(SimpleNamespace(kin_config=None, encoder_path=ENCODER, fps=30.0), st)
+    want = np.array([k.root_pos for k in ks])
+    seen = np.array([k.valid for k in ks]) | (np.arange(len(ks)) > np.argmax([k.valid for k in ks]))
+    np.testing.assert_allclose(so.root_estimate[seen], want[seen], atol=1e-3)
+    assert stream_obs(st, CausalEncoder(ENCODER)).root_estimate is None  # only built when asked
+
+    env, _ = _env(tmp_path, guidance="root3d")
+    o = env.reset()["student"]
+    sl = obs_spec.STUDENT.slices()
+    r = o[:, sl["rays"]]
+    assert np.abs(r[:, :3]).max() > 0 and not r[:, 3:].any() and not o[:, sl["ray_conf"]].any()
 
 
 # ----------------------------------------------------------------------------- rewards, AMP, PPO
@@ -311,7 +368,8 @@ def test_student_config_rejects_unknown_fields():
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
-    assert cfg.student.guidance in ("rays", "none")
+    from physhmr.sim.observations import GUIDANCE_MODES
+    assert cfg.student.guidance in GUIDANCE_MODES
 
 
 # ----------------------------------------------------------------------------- runner, export, runtime
@@ -405,6 +463,25 @@ def test_bench_track_and_v2a_rows(tmp_path):
     summary = B.summarise(rows)
     assert [s["method"] for s in summary] == ["gt", *methods] and "mpjpe_all" in summary[1]
     assert "resets" in B.write_outputs(summary, rows, tmp_path / "bq", "test").read_text()
+
+
+def test_runtime_refuses_an_ablation_bundle_the_harness_runs(tmp_path):
+    """A "root3d" student (Table 3 ablation) names its guidance in the manifest: the runtime (rays only)
+    refuses it with the field named; the harness's v2a row accepts it."""
+    from _runtime_helpers import make_student_bundle
+    from physhmr.policies.bundle import BundleError, write_manifest
+    from physhmr.runtime.stages import StudentPolicy
+    from physhmr.sim.observations import GUIDANCE_MODES
+
+    b = make_student_bundle(tmp_path / "s")
+    write_manifest(b, "student", "absolute", {"policy": "policy.onnx", "encoder": "encoder.onnx"},
+                   {"policy": ["student"]}, extra={"guidance": "root3d"})
+    with pytest.raises(BundleError, match="'guidance' is 'root3d'"):
+        StudentPolicy(b)
+    assert StudentPolicy(b, guidance=GUIDANCE_MODES).guidance == "root3d"
+    write_manifest(b, "student", "absolute", {"policy": "policy.onnx", "encoder": "encoder.onnx"},
+                   {"policy": ["student"]})
+    assert StudentPolicy(b).guidance == "rays"  # bundles before the field: pixel-as-ray
 
 
 def test_config_base_chain(tmp_path):

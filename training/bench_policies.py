@@ -110,33 +110,38 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
     """``variant``: "" (the student), "nofeat" (F_t zeroed), "shuffle" (rays from the previous clip's stream)."""
     from physhmr.runtime.encoder import CausalEncoder
     from physhmr.runtime.stages import StudentPolicy
-    from physhmr.sim.observations import BodyState, student_obs
+    from physhmr.sim.observations import GUIDANCE_MODES, BodyState, apply_guidance, student_obs
 
     from .student_streams import stream_obs
 
     folder = Path(student or getattr(ctx, "student_path", None) or DEFAULT_STUDENT)
-    policy = StudentPolicy(folder)
+    policy = StudentPolicy(folder, guidance=GUIDANCE_MODES)  # ablation bundles (Table 3) run here too
+    mode = policy.guidance
     enc = CausalEncoder(policy.bundle.path("encoder"))
     state = SimpleNamespace(prev=None)
 
     def run(stream) -> np.ndarray:
         ks = kin_ticks(ctx, stream)
-        so = stream_obs(stream, enc)
-        px, conf = so.ray_px, so.ray_conf
-        if variant == "shuffle":
+        so = stream_obs(stream, enc, root_estimate=mode == "root3d")
+        px, conf, root = so.ray_px, so.ray_conf, so.root_estimate
+        if variant == "shuffle":  # the global guidance (rays, or the 3-D root) from another clip
             other = state.prev if state.prev is not None and len(state.prev.ray_px) == len(px) else None
             state.prev = so
-            if other is None:  # the first clip: its own rays, time-reversed
+            if other is None:  # the first clip: its own guidance, time-reversed
                 px, conf = px[::-1], conf[::-1]
+                root = root[::-1] if root is not None else None
             else:
-                px, conf = other.ray_px, other.ray_conf
+                px, conf, root = other.ray_px, other.ray_conf, other.root_estimate
         feat = np.zeros_like(so.feature) if variant == "nofeat" else so.feature
         s = _Sim()
         s.reset_to(ks[0])
         out = np.empty((len(ks), sk.NUM_BODIES, 3))
         for t, k in enumerate(ks):
-            obs = student_obs(BodyState.from_sim(s.sim), s.sim.site_pos, feat[t:t + 1], so.root_rot_next_cam[t:t + 1],
+            body = BodyState.from_sim(s.sim)
+            obs = student_obs(body, s.sim.site_pos, feat[t:t + 1], so.root_rot_next_cam[t:t + 1],
                               px[t:t + 1], conf[t:t + 1], so.K, so.T_hat_c2w)
+            if mode != "rays":
+                obs = apply_guidance(obs, mode, body, root[t:t + 1] if root is not None else None)
             out[t] = s.step(policy.targets_from_obs(obs), k)
         run.resets = getattr(run, "resets", 0) + s.resets
         return out

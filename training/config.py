@@ -191,8 +191,9 @@ class StudentSettings:
     explore_in_distill: bool = False
     """Sample the student's Gaussian while distilling (else it acts with its mean: DAgger)."""
     guidance: str = "rays"
-    """Global guidance in the observation: "rays" (pixel-as-ray), "none" (rays, confidences and Δτ
-    zeroed: Table 3's no-global-guidance row)."""
+    """Global guidance in the observation (``sim.observations.apply_guidance``, paper Table 3): "rays"
+    (pixel-as-ray), "root3d" (the runtime's Kin root estimate from the same frames, as a heading-frame
+    displacement from the simulated root, in place of the rays), "none" (rays and confidences zeroed)."""
     streams_per_clip: int = 8
     """Synthetic streams (camera + noise seeds) per clip; episodes draw one at random."""
     stream_seed: int = 7

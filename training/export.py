@@ -143,6 +143,7 @@ def export_student_bundle(model, folder: str | Path, cfg, steps: int, encoder_di
     export_onnx(model, folder / "policy.onnx", obs_spec.STUDENT.size, meta)
     extra = {
         "inputs_detail": {"student": obs_spec.STUDENT.to_dict()},
+        "guidance": cfg.student.guidance,
         "reward": {"imitation": dict(vars(cfg.reward)), "weights": dict(vars(cfg.weights)),
                    "amp": dict(vars(cfg.amp))},
         "training": {"steps": int(steps), "algorithm": "DAgger distillation + PPO (AMP, energy)",

@@ -110,7 +110,7 @@ class StudentRunner(RunnerBase):
         self.encoder_dir = enc_dir
         self.streams = StreamCache(self.clips, self.encoder, cfg.student.streams_per_clip,
                                    noise=Noise(model=NoiseModel.load()), max_streams=cfg.student.max_streams,
-                                   seed=cfg.student.stream_seed)
+                                   seed=cfg.student.stream_seed, root_estimate=cfg.student.guidance == "root3d")
         self.env = StudentEnv(self.bank, cfg.env, cfg.reward, cfg.student, cfg.weights, self.teacher, self.streams,
                               seed=cfg.run.seed)
         n = cfg.env.num_envs

@@ -29,7 +29,7 @@ import numpy as np
 
 from physhmr.sim import obs_spec
 from physhmr.sim import skeleton as sk
-from physhmr.sim.observations import BodyState, amp_frame, student_obs, teacher_obs
+from physhmr.sim.observations import GUIDANCE_MODES, BodyState, amp_frame, apply_guidance, student_obs, teacher_obs
 from physhmr.sim.physics_spec import PHYSICS_SPEC
 
 from .amp import bank_amp_frames, window_indices
@@ -38,7 +38,7 @@ from .imitation_env import ImitationEnv
 from .reference import ReferenceBank
 from .rewards import energy_term, imitation_terms
 
-GUIDANCE = ("rays", "none")
+GUIDANCE = GUIDANCE_MODES
 
 
 class Teacher:
@@ -133,14 +133,23 @@ class StudentEnv(ImitationEnv):
             K[i], T[i] = so.K, so.T_hat_c2w
         return feat, rrn, px, conf, K, T
 
+    def root_estimates(self) -> np.ndarray:
+        """(N, 3) per env the stream's Kin root at the current tick (the "root3d" guidance)."""
+        out = np.empty((self.n, 3))
+        for i, so in enumerate(self.stream):
+            if so.root_estimate is None:
+                raise RuntimeError("student.guidance = 'root3d' needs streams built with root_estimate=True")
+            out[i] = so.root_estimate[min(int(self.frame[i]), len(so.root_estimate) - 1)]
+        return out
+
     def observe(self) -> dict[str, np.ndarray]:
         sim = self.sim_state()
         feat, rrn, px, conf, K, T = self.stream_inputs()
         s = student_obs(sim, self.sim.site_pos, feat, rrn, px, conf, K, T)
-        if self.student_cfg.guidance == "none":
-            sl = obs_spec.STUDENT.slices()
-            s[:, sl["rays"]] = 0.0
-            s[:, sl["ray_conf"]] = 0.0
+        mode = self.student_cfg.guidance
+        if mode != "rays":
+            root = self.root_estimates() if mode == "root3d" else None
+            s = apply_guidance(s, mode, sim, root)
         return {"student": s, "teacher": teacher_obs(sim, self.bank.state(self.next_ref_index()))}
 
     def teacher_targets(self, obs: dict[str, np.ndarray]) -> np.ndarray:

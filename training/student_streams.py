@@ -21,6 +21,7 @@ from __future__ import annotations
 import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -45,6 +46,7 @@ class StreamObs:
     K: np.ndarray  # (3, 3)
     T_hat_c2w: np.ndarray  # (4, 4)
     delay: int
+    root_estimate: np.ndarray | None = None  # (T, 3) Kin's world root (the "root3d" guidance), when asked
 
     @property
     def nbytes(self) -> int:
@@ -66,7 +68,7 @@ def newest_at_or_before(ok: np.ndarray, delay: int) -> np.ndarray:
 
 
 def build_stream_obs(clip, key: tuple, encoder, cams: CameraDistribution | None = None,
-                     noise: Noise | None = None) -> StreamObs:
+                     noise: Noise | None = None, root_estimate: bool = False) -> StreamObs:
     """Stream ``key`` = (camera, noise seed) of ``clip`` through the encoder (see the module docstring).
     Where the runtime's static-camera estimate fails on a drawn view (it would fall back to a default
     camera), the stream is redrawn from the next seed (``MAX_CAMERA_TRIES``)."""
@@ -81,11 +83,35 @@ def build_stream_obs(clip, key: tuple, encoder, cams: CameraDistribution | None 
     if st is None:
         raise RuntimeError(f"stream {key} of clip {clip.name!r}: the camera estimate failed {MAX_CAMERA_TRIES} times "
                            f"({last})")
-    return stream_obs(st, encoder, (clip.name,) + tuple(key))
+    return stream_obs(st, encoder, (clip.name,) + tuple(key), root_estimate=root_estimate)
 
 
-def stream_obs(st, encoder, key: tuple = ()) -> StreamObs:
-    """Per-tick student inputs of a ready ``synthetic.Stream`` (the benchmark's streams come this way)."""
+def kin_root_per_frame(st, enc: dict, kin_config=None) -> np.ndarray:
+    """(T, 3) the runtime's Kin root position after each received frame of ``st`` (NaN before the first),
+    with the encoder's outputs ``enc`` of the received frames (``CausalEncoder.run_sequence``): Kin as
+    the runtime runs it, causal, frame by frame."""
+    from physhmr.runtime.kin import EncoderPose, KinematicEstimator, default_config
+    from physhmr.sim.physics_spec import PHYSICS_SPEC
+
+    cam = SimpleNamespace(K=st.K, T_hat_c2w=st.T_hat_c2w)
+    kin = KinematicEstimator(cam, kin_config or default_config())
+    T = len(st.received)
+    out = np.full((T, 3), np.nan)
+    row = -1
+    for t in range(T):
+        if not st.received[t]:
+            continue
+        row += 1
+        pr = SimpleNamespace(found=bool(st.found[t]), landmarks_px=st.landmarks_px[t], confidence=st.confidence[t],
+                             world=st.world[t])
+        eo = EncoderPose(enc["root_rot"][row], enc["local_rot"][row]) if pr.found else None
+        out[t] = kin.update(pr, t * PHYSICS_SPEC.control_dt, encoder_out=eo).root_pos
+    return out
+
+
+def stream_obs(st, encoder, key: tuple = (), root_estimate: bool = False) -> StreamObs:
+    """Per-tick student inputs of a ready ``synthetic.Stream`` (the benchmark's streams come this way).
+    ``root_estimate``: also Kin's root at each tick (the "root3d" guidance's input)."""
     x = st.encoder_inputs()
     rows = np.nonzero(st.received)[0]
     enc = encoder.run_sequence(x[rows])
@@ -96,10 +122,18 @@ def stream_obs(st, encoder, key: tuple = ()) -> StreamObs:
     conf = st.confidence[:, sk.RAY_SITE_BLAZEPOSE]
     ray_conf = conf[jf].astype(np.float32)
     ray_conf[~(st.received & st.found)[jf]] = 0.0  # no person seen yet
+    root = None
+    if root_estimate:
+        per_frame = kin_root_per_frame(st, enc)
+        root = per_frame[j]
+        first = np.nonzero(np.isfinite(per_frame[:, 0]))[0]
+        root[~np.isfinite(root[:, 0])] = per_frame[first[0]] if len(first) else 0.0  # before Kin's first estimate
+        root = root.astype(np.float32)
     return StreamObs(key=tuple(key), feature=np.asarray(enc["feature"][pos[j]], np.float32),
                      root_rot_next_cam=np.asarray(enc["root_rot_next"][pos[j]], np.float32),
                      ray_px=px[jf].astype(np.float32), ray_conf=ray_conf,
-                     K=np.asarray(st.K, np.float64), T_hat_c2w=np.asarray(st.T_hat_c2w, np.float64), delay=st.delay)
+                     K=np.asarray(st.K, np.float64), T_hat_c2w=np.asarray(st.T_hat_c2w, np.float64), delay=st.delay,
+                     root_estimate=root)
 
 
 class StreamCache:
@@ -107,7 +141,8 @@ class StreamCache:
     beyond ``max_streams``)."""
 
     def __init__(self, clips, encoder, streams_per_clip: int, noise: Noise | None = None,
-                 cams: CameraDistribution | None = None, max_streams: int = 2048, seed: int = 0):
+                 cams: CameraDistribution | None = None, max_streams: int = 2048, seed: int = 0,
+                 root_estimate: bool = False):
         if streams_per_clip < 1:
             raise ValueError(f"student.streams_per_clip must be >= 1, got {streams_per_clip}")
         self.clips = list(clips)
@@ -117,6 +152,7 @@ class StreamCache:
         self.cams = cams
         self.max = max_streams
         self.seed = seed
+        self.root_estimate = root_estimate
         self.cache: OrderedDict[tuple, StreamObs] = OrderedDict()
         self.built = 0
 
@@ -126,7 +162,8 @@ class StreamCache:
         if hit is not None:
             self.cache.move_to_end(key)
             return hit
-        so = build_stream_obs(self.clips[clip], (k, self.seed), self.encoder, self.cams, self.noise)
+        so = build_stream_obs(self.clips[clip], (k, self.seed), self.encoder, self.cams, self.noise,
+                              root_estimate=self.root_estimate)
         self.built += 1
         self.cache[key] = so
         while len(self.cache) > self.max:
