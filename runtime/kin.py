@@ -31,7 +31,6 @@ No torch here; everything is numpy.
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -43,6 +42,7 @@ from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk
 from physhmr.sim.rotations import nearest_branch
 from physhmr.sim.retarget import fk_numpy
+from physhmr.sim.tomlconfig import merge_into, read_toml
 
 NUM_SITES = len(sk.SITE_NAMES)
 SITE_BODY = np.array([sk.BODY_INDEX[s.body] for s in sk.SITES], np.int64)
@@ -260,31 +260,11 @@ class KinConfig:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "KinConfig":
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"kin config not found: {path}")
-        try:
-            data = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not valid TOML: {exc}") from exc
-        table = data.get("kin")
-        if not isinstance(table, dict):
-            raise ValueError(f"{path}: missing [kin] table")
-        return cls.from_dict(table, str(path))
+        return cls.from_dict(read_toml(path, "kin", what="kin config"), str(path))
 
     @classmethod
     def from_dict(cls, table: dict, where: str = "<dict>") -> "KinConfig":
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(table) - set(known))
-        if unknown:
-            raise ValueError(f"{where}: [kin] has unknown keys {unknown}")
-        kw = {}
-        for k, v in table.items():
-            typ = int if known[k].type in ("int", int) else float
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"{where}: kin.{k} must be a number, got {v!r}")
-            kw[k] = typ(v)
-        cfg = cls(**kw)
+        cfg = merge_into(cls(), table, f"{where}: kin")
         cfg.validate(where)
         return cfg
 

@@ -37,9 +37,8 @@ import os
 import queue
 import threading
 import time
-import tomllib
 from collections import deque
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -60,6 +59,7 @@ from physhmr.sim.humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT
 from physhmr.sim.motion import Kinematics
 from physhmr.sim.observations import BodyState
 from physhmr.sim.physics_spec import PHYSICS_SPEC
+from physhmr.sim.tomlconfig import merge_into, read_toml
 
 log = logging.getLogger("physhmr.runtime")
 
@@ -139,25 +139,16 @@ class PipelineConfig:
 
 
 def load_config(path: str | Path, base: PipelineConfig | None = None) -> PipelineConfig:
-    """A PipelineConfig from a TOML file's ``[run]`` table; unknown keys are an error naming them."""
-    path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise PipelineError(f"config file not found: {path}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise PipelineError(f"{path}: not valid TOML: {exc}") from None
+    """A PipelineConfig from a TOML file's ``[run]`` table; unknown keys or wrong types are an error
+    naming them (``sim.tomlconfig``)."""
+    data = read_toml(path, what="config file", error=PipelineError)
     table = data.get("run", {})
     if not isinstance(table, dict):
         raise PipelineError(f"{path}: [run] must be a table")
-    names = {f.name for f in fields(PipelineConfig)}
-    unknown = sorted(set(table) - names)
-    if unknown:
-        raise PipelineError(f"{path}: [run] has unknown keys {unknown} (known: {sorted(names)})")
-    cfg = base or PipelineConfig()
-    for k, v in table.items():
-        setattr(cfg, k, v)
-    return cfg
+    try:
+        return merge_into(base or PipelineConfig(), table, f"{path}: [run]")
+    except ValueError as exc:
+        raise PipelineError(str(exc)) from None
 
 
 # ------------------------------------------------------------------------------ sources

@@ -321,8 +321,11 @@ def test_toml_config(tmp_path):
     cfg = load_config(tmp_path / "run.toml")
     assert (cfg.mode, cfg.blend_ticks, cfg.realtime) == ("track", 4, True)
     (tmp_path / "bad.toml").write_text('[run]\nmode = "track"\nblend = 4\n')
-    with pytest.raises(PipelineError, match=r"unknown keys \['blend'\]"):
+    with pytest.raises(PipelineError, match=r"bad.toml: \[run\]: unknown field 'blend'"):
         load_config(tmp_path / "bad.toml")
+    (tmp_path / "bad2.toml").write_text('[run]\nblend_ticks = "four"\n')
+    with pytest.raises(PipelineError, match=r"\[run\].blend_ticks: expected a number, got 'four'"):
+        load_config(tmp_path / "bad2.toml")
     with pytest.raises(PipelineError, match="config file not found"):
         load_config(tmp_path / "none.toml")
     # the shipped example lists every field at its default

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from physhmr.sim.tomlconfig import merge_into, read_toml
 
 
 @dataclass
@@ -220,24 +221,8 @@ class StudentConfig:
 
 
 def _merge(dc, data: dict[str, Any], where: str):
-    names = {f.name: f for f in dataclasses.fields(dc)}
-    for k, v in data.items():
-        if k not in names:
-            raise ValueError(f"{where}: unknown field {k!r} (known: {', '.join(sorted(names))})")
-        cur = getattr(dc, k)
-        if dataclasses.is_dataclass(cur):
-            if not isinstance(v, dict):
-                raise ValueError(f"{where}.{k}: expected a table, got {type(v).__name__}")
-            _merge(cur, v, f"{where}.{k}")
-        else:
-            if isinstance(cur, bool) and not isinstance(v, bool):
-                raise ValueError(f"{where}.{k}: expected true/false, got {v!r}")
-            if isinstance(cur, (int, float)) and not isinstance(cur, bool) and not isinstance(v, (int, float)):
-                raise ValueError(f"{where}.{k}: expected a number, got {v!r}")
-            if isinstance(cur, float) and isinstance(v, int):
-                v = float(v)
-            setattr(dc, k, v)
-    return dc
+    """``data`` into the dataclass ``dc`` (``sim.tomlconfig.merge_into``: unknown keys and wrong types fail)."""
+    return merge_into(dc, data, where)
 
 
 def parse_overrides(items: list[str]) -> dict:
@@ -264,10 +249,7 @@ def _merge_file(cfg, p: Path, seen: list[Path]) -> None:
         raise FileNotFoundError(f"config file not found: {p}" + (f" (base of {seen[-1]})" if seen else ""))
     if p.resolve() in seen:
         raise ValueError(f"{p}: circular 'base' chain: {' -> '.join(map(str, seen))}")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{p}: invalid TOML: {exc}") from None
+    data = read_toml(p)
     base = data.pop("base", None)
     if base is not None:
         if not isinstance(base, str):

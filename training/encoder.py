@@ -20,7 +20,6 @@ import hashlib
 import json
 import math
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +32,7 @@ from physhmr.sim import obs_spec
 from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk
 from physhmr.sim.motion import MotionLibrary
+from physhmr.sim.tomlconfig import merge_into, read_toml
 
 from .noise_model import NoiseModel
 from .synthetic import CameraDistribution, Noise, make_stream
@@ -76,26 +76,10 @@ class EncoderConfig:
 
     @classmethod
     def load(cls, path: str | Path | None, overrides: dict | None = None) -> "EncoderConfig":
-        table: dict = {}
-        if path is not None:
-            p = Path(path)
-            if not p.is_file():
-                raise FileNotFoundError(f"encoder config not found: {p}")
-            d = tomllib.loads(p.read_text())
-            if "encoder" not in d:
-                raise ValueError(f"{p}: missing [encoder] table")
-            table = dict(d["encoder"])
-        table.update((overrides or {}).get("encoder", {}))
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        bad = sorted(set(table) - set(known))
-        if bad:
-            raise ValueError(f"{path}: [encoder] has unknown keys {bad}")
         cfg = cls()
-        for k, v in table.items():
-            cur = getattr(cfg, k)
-            if isinstance(cur, bool) or not isinstance(v, type(cur)) and not (isinstance(cur, float) and isinstance(v, int)):
-                raise ValueError(f"{path}: encoder.{k} must be {type(cur).__name__}, got {v!r}")
-            setattr(cfg, k, type(cur)(v))
+        if path is not None:
+            merge_into(cfg, read_toml(path, "encoder", what="encoder config"), f"{path}: encoder")
+        merge_into(cfg, (overrides or {}).get("encoder", {}), "overrides: encoder")
         return cfg
 
 

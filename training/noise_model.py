@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from physhmr.sim import skeleton as sk
+from physhmr.sim.tomlconfig import merge_into, read_toml
 
 CONFIG_PATH = Path(__file__).resolve().parent / "configs" / "noise.toml"
 SITES = sk.SITE_BLAZEPOSE  # the 19 BlazePose landmarks the humanoid carries
@@ -84,21 +84,7 @@ class NoiseModel:
 
     @classmethod
     def load(cls, path: str | Path = CONFIG_PATH) -> "NoiseModel":
-        path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"noise model not found: {path}")
-        try:
-            d = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not valid TOML: {exc}") from exc
-        table = d.get("noise")
-        if not isinstance(table, dict):
-            raise ValueError(f"{path}: missing [noise] table")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(table) - known)
-        if unknown:
-            raise ValueError(f"{path}: [noise] has unknown keys {unknown}")
-        m = cls(**table)
+        m = merge_into(cls(), read_toml(path, "noise", what="noise model"), f"{path}: noise")
         m.validate(str(path))
         return m
 
