@@ -175,7 +175,12 @@ class StudentSettings:
     distill: bool = True
     """Distillation loss on (ablation: PPO only = false)."""
     distill_coef: float = 1.0
-    """Weight of L_distill = mean over hinges of (student target − teacher target)² (rad²)."""
+    """Weight of L_distill = mean over hinges of (student target − teacher target)² (rad²) while distilling."""
+    ppo_distill_coef: float = 1000.0
+    """Weight of L_distill once PPO runs (L = c·L_distill + L_ppo, paper eq. 6).  The surrogate's gradient
+    grows as 1/σ (log-std −5: ×150) while L_distill is ~0.004 rad²: at c = 1 PPO overrode the distilled
+    policy (episodes 57 -> 38 steps, RMSE 0.06 -> 0.11 rad in 100 iterations); at 1000 it held the
+    distilled policy and raised episode success (0.41 -> 0.50)."""
     ppo: bool = True
     """PPO on R (ablation: distillation only = false)."""
     distill_iters: int = 200

@@ -247,7 +247,7 @@ class StudentRunner(RunnerBase):
         roll_s = st.obs.reshape(-1, S_DIM).clone()
         roll_c = st.critic_obs.reshape(-1, C_DIM).clone()
         targets = self.teacher_targets.reshape(-1, sk.NUM_HINGES)
-        coef = cfg.student.distill_coef
+        coef = cfg.student.distill_coef if phase == "distill" else cfg.student.ppo_distill_coef
 
         def aux(idx, mean):
             dl = distill_loss(mean, targets[idx])
