@@ -38,12 +38,13 @@ def _export_teacher(args) -> int:
     import torch
 
     from physhmr.sim import obs_spec, skeleton as sk
+    from physhmr.sim.tomlconfig import merge_into
 
-    from .config import TeacherConfig, _merge
+    from .config import TeacherConfig
     from .export import export_teacher_bundle, onnx_parity
     from .ppo import ActorCritic
     ck = torch.load(Path(args.run) / "checkpoint.pt", map_location="cpu", weights_only=False)
-    cfg = _merge(TeacherConfig(), ck["config"], "checkpoint.config")
+    cfg = merge_into(TeacherConfig(), ck["config"], "checkpoint.config")
     model = ActorCritic(obs_spec.TEACHER.size, sk.NUM_HINGES, cfg.ppo)
     model.load_state_dict(ck["model"])
     metrics = {}

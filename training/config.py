@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from physhmr.sim.tomlconfig import merge_into, read_toml
 
@@ -225,11 +224,6 @@ class StudentConfig:
         return dataclasses.asdict(self)
 
 
-def _merge(dc, data: dict[str, Any], where: str):
-    """``data`` into the dataclass ``dc`` (``sim.tomlconfig.merge_into``: unknown keys and wrong types fail)."""
-    return merge_into(dc, data, where)
-
-
 def parse_overrides(items: list[str]) -> dict:
     """``["run.max_iters=10", ...]`` (values parsed as JSON, else kept as strings) -> nested dict."""
     import json
@@ -260,7 +254,7 @@ def _merge_file(cfg, p: Path, seen: list[Path]) -> None:
         if not isinstance(base, str):
             raise ValueError(f"{p}: 'base' must be a file name, got {base!r}")
         _merge_file(cfg, p.parent / base, seen + [p.resolve()])
-    _merge(cfg, data, str(p))
+    merge_into(cfg, data, str(p))
 
 
 def load_config(path: str | Path | None = None, overrides: dict | None = None, cls=TeacherConfig):
@@ -269,5 +263,5 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None, c
     if path is not None:
         _merge_file(cfg, Path(path), [])
     if overrides:
-        _merge(cfg, overrides, "overrides")
+        merge_into(cfg, overrides, "overrides")
     return cfg

@@ -99,6 +99,21 @@ class Curriculum:
         return False
 
 
+def rollout_columns(terms_sum: dict[str, float], horizon: int, eps: list, success: float) -> dict:
+    """The log columns teacher and student share: per-step reward terms (means over the rollout),
+    their total, and the episodes that ended in it (mean length, recent success, count)."""
+    row = {f"reward/{k}": round(v / horizon, 5) for k, v in terms_sum.items()}
+    row["reward/total"] = round(sum(v / horizon for v in terms_sum.values()), 5)
+    row["episode/length"] = round(float(np.mean([e.length for e in eps])), 2) if eps else float("nan")
+    row["episode/success"] = round(success, 4)
+    row["episode/count"] = len(eps)
+    return row
+
+
+def max_rss_mb() -> float:
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+
+
 class RunnerBase(ABC):
     """What every training runner shares: ranks, seeding, the output folder, the atomic checkpoint,
     the CSV log, seeding a run from a committed checkpoint, and the SIGTERM-safe ``train`` loop with
@@ -352,18 +367,10 @@ class TeacherRunner(RunnerBase):
         row = {"iteration": self.iteration, "steps": self.steps, "wall_s": round(self.wall, 2),
                "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
                "update_s": round(t2 - t1, 3), "stage": self.curriculum.stage, "active_clips": len(self.env.active)}
-        H = cfg.ppo.horizon
-        total = 0.0
-        for k, val in terms_sum.items():
-            row[f"reward/{k}"] = round(val / H, 5)
-            total += val / H
-        row["reward/total"] = round(total, 5)
-        row["episode/length"] = round(float(np.mean([e.length for e in eps])), 2) if eps else float("nan")
-        row["episode/success"] = round(success, 4)
-        row["episode/count"] = len(eps)
+        row.update(rollout_columns(terms_sum, cfg.ppo.horizon, eps, success))
         row["sim/diverged"] = diverged
         row.update({k: round(v, 6) for k, v in logs.items()})
-        row["mem/max_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        row["mem/max_rss_mb"] = max_rss_mb()
         return row
 
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import random
-import resource
 import time
 from pathlib import Path
 
@@ -36,7 +35,7 @@ from physhmr.sim import obs_spec, skeleton as sk
 from .config import StudentConfig, load_config, parse_overrides
 from .ppo import PPO, ActorCritic
 from .reference import ReferenceBank
-from .runner import RunnerBase, load_training_clips, resolve
+from .runner import RunnerBase, load_training_clips, max_rss_mb, resolve, rollout_columns
 from .student_env import StudentEnv, Teacher, student_targets
 
 S_DIM = obs_spec.STUDENT.size
@@ -279,16 +278,9 @@ class StudentRunner(RunnerBase):
                "beta": round(beta, 4), "teacher_share": round(teacher_share / H, 4),
                "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
                "update_s": round(t2 - t1, 3), "streams_built": self.streams.built}
-        total = 0.0
-        for k, val in terms_sum.items():
-            row[f"reward/{k}"] = round(val / H, 5)
-            total += val / H
-        row["reward/total"] = round(total, 5)
-        row["episode/length"] = round(float(np.mean([e.length for e in eps])), 2) if eps else float("nan")
-        row["episode/success"] = round(success, 4)
-        row["episode/count"] = len(eps)
+        row.update(rollout_columns(terms_sum, H, eps, success))
         row.update({k: round(float(v), 6) for k, v in logs.items()})
-        row["mem/max_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+        row["mem/max_rss_mb"] = max_rss_mb()
         return row
 
 
@@ -323,7 +315,7 @@ def export_from_runner(runner: StudentRunner, folder: str | Path, metrics: dict 
 
 def export_from_checkpoint(checkpoint: str | Path, folder: str | Path, metrics: dict | None = None) -> Path:
     """Bundle + slim checkpoint (+ the log beside the checkpoint) from a run's checkpoint.pt."""
-    from .config import _merge
+    from physhmr.sim.tomlconfig import merge_into
 
     path = Path(checkpoint)
     if not path.is_file():
@@ -331,7 +323,7 @@ def export_from_checkpoint(checkpoint: str | Path, folder: str | Path, metrics: 
     ck = torch.load(path, map_location="cpu", weights_only=False)
     if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
         raise ValueError(f"{path}: obs spec v{ck.get('obs_spec_version')} != v{obs_spec.OBS_SPEC_VERSION}")
-    cfg = _merge(StudentConfig(), ck["config"], f"{path}:config")
+    cfg = merge_into(StudentConfig(), ck["config"], f"{path}:config")
     model = ActorCritic(S_DIM, sk.NUM_HINGES, cfg.ppo, critic_obs_dim=C_DIM)
     model.load_state_dict(ck["model"])
     log = path.parent / "log.csv"

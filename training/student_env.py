@@ -31,9 +31,10 @@ from physhmr.sim import obs_spec
 from physhmr.sim import skeleton as sk
 from physhmr.sim.observations import GUIDANCE_MODES, BodyState, amp_frame, apply_guidance, student_obs, teacher_obs
 from physhmr.sim.physics_spec import PHYSICS_SPEC
+from physhmr.sim.tomlconfig import merge_into
 
 from .amp import bank_amp_frames, window_indices
-from .config import EnvConfig, RewardConfig, StudentRewardConfig, StudentSettings, TeacherConfig, _merge
+from .config import EnvConfig, RewardConfig, StudentRewardConfig, StudentSettings, TeacherConfig
 from .imitation_env import ImitationEnv
 from .reference import ReferenceBank
 from .rewards import energy_term, imitation_terms
@@ -60,7 +61,7 @@ class Teacher:
         if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
             raise ValueError(f"teacher checkpoint {path}: obs spec v{ck.get('obs_spec_version')}, "
                              f"this build is v{obs_spec.OBS_SPEC_VERSION}")
-        self.cfg = _merge(TeacherConfig(), ck["config"], f"{path}:config")
+        self.cfg = merge_into(TeacherConfig(), ck["config"], f"{path}:config")
         if self.cfg.env.residual_base not in ("ref", "pd_ff"):
             raise ValueError(f"teacher checkpoint {path}: env.residual_base {self.cfg.env.residual_base!r}")
         self.model = ActorCritic(obs_spec.TEACHER.size, sk.NUM_HINGES, self.cfg.ppo)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -93,8 +92,9 @@ def kin_root_per_frame(st, enc: dict, kin_config=None) -> np.ndarray:
     from physhmr.runtime.kin import EncoderPose, KinematicEstimator, default_config
     from physhmr.sim.physics_spec import PHYSICS_SPEC
 
-    cam = SimpleNamespace(K=st.K, T_hat_c2w=st.T_hat_c2w)
-    kin = KinematicEstimator(cam, kin_config or default_config())
+    from .bench_quality import _camera, _pose_frames
+
+    kin = KinematicEstimator(_camera(st), kin_config or default_config())
     T = len(st.received)
     out = np.full((T, 3), np.nan)
     row = -1
@@ -102,8 +102,7 @@ def kin_root_per_frame(st, enc: dict, kin_config=None) -> np.ndarray:
         if not st.received[t]:
             continue
         row += 1
-        pr = SimpleNamespace(found=bool(st.found[t]), landmarks_px=st.landmarks_px[t], confidence=st.confidence[t],
-                             world=st.world[t])
+        pr = _pose_frames(st, t)
         eo = EncoderPose(enc["root_rot"][row], enc["local_rot"][row]) if pr.found else None
         out[t] = kin.update(pr, t * PHYSICS_SPEC.control_dt, encoder_out=eo).root_pos
     return out
