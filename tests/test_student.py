@@ -324,6 +324,31 @@ def test_amp_discriminator_separates_real_from_noised_windows():
     np.testing.assert_array_equal(idx[0], bank.starts[1] + np.array([0, 0, 0, 0, 0, 0, 0, 1, 2, 3]))
 
 
+def test_amp_logit_regularisation_and_weight_decay_keep_the_discriminator_off_its_targets():
+    from physhmr.training.amp import AMP, bank_amp_frames
+    from physhmr.training.config import AMPConfig
+    from physhmr.training.reference import ReferenceBank
+    from physhmr.training.student import real_amp_windows
+
+    bank = ReferenceBank.from_clips([procedural.walk(4.0), procedural.wave(4.0)])
+    frames, wins = bank_amp_frames(bank), real_amp_windows(bank)
+    real = torch.from_numpy(frames[wins[:256]])
+    out = {}
+    for reg in (0.0, 0.5):
+        torch.manual_seed(0)
+        amp = AMP(AMPConfig(hidden=[64], steps=1, batch=64, replay_size=512, lr=1e-3, logit_reg=reg,
+                            weight_decay=reg / 500), frames, wins, seed=0)
+        rng = np.random.default_rng(0)
+        for _ in range(200):  # an easy task: fakes are real windows plus large noise
+            logs = amp.update(real + torch.from_numpy(rng.normal(0, 2.0, real.shape).astype(np.float32)))
+        with torch.no_grad():
+            out[reg] = (float(amp.disc.output_weight().norm()), logs["amp/d_real"] - logs["amp/d_fake"], logs["amp/loss"])
+    (w0, gap0, loss0), (w1, gap1, loss1) = out[0.0], out[0.5]
+    assert w1 < 0.85 * w0, out  # the output layer is held small ...
+    assert gap1 < gap0 - 0.05, out  # ... so D(real) - D(fake) stays further from its saturated 2
+    assert loss1 > loss0, out  # the penalties are part of the loss
+
+
 def test_asymmetric_critic_storage_and_masked_surrogate():
     from physhmr.training.ppo import PPO, ActorCritic
 

@@ -6,7 +6,8 @@ angular velocity, 69 hinge positions and velocities, hands and feet in the root 
 function for the mocap (real) windows and the policy's (fake) ones.
 
 Loss (least squares GAN): (D(real) − 1)² + (D(fake) + 1)² + ``gp_weight`` · ‖∇D(real)‖² (the
-gradient penalty on real samples, w.r.t. the normalised input).  Style reward:
+gradient penalty on real samples, w.r.t. the normalised input) + ``logit_reg`` · Σ w²(output layer) +
+``weight_decay`` · Σ w²(all layers) — the last two keep D off its ±1 targets, where the reward is flat.  Style reward:
 r = max(0, 1 − 0.25 (D(fake) − 1)²).  Fake samples mix the newest rollout with a replay buffer of
 older policy windows.
 """
@@ -52,6 +53,14 @@ class Discriminator(nn.Module):
         super().__init__()
         self.norm = RunningNorm(WINDOW * FRAME_DIM, obs_clip)
         self.net = mlp(WINDOW * FRAME_DIM, hidden, 1)
+
+    def output_weight(self) -> torch.Tensor:
+        return self.net[-1].weight
+
+    def weight_penalties(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(Σ w² of the output layer, Σ w² of every linear layer's weights)."""
+        ws = [m.weight for m in self.net if isinstance(m, nn.Linear)]
+        return (self.output_weight() ** 2).sum(), sum((w ** 2).sum() for w in ws)
 
     def forward_normed(self, z: torch.Tensor) -> torch.Tensor:
         return self.net(z).squeeze(-1)
@@ -120,7 +129,9 @@ class AMP:
             df = self.disc(f)
             grad = torch.autograd.grad(dr.sum(), zr, create_graph=True)[0]
             gp = (grad * grad).sum(-1).mean()
-            loss = ((dr - 1.0) ** 2).mean() + ((df + 1.0) ** 2).mean() + cfg.gp_weight * gp
+            logit_w, all_w = self.disc.weight_penalties()
+            loss = (((dr - 1.0) ** 2).mean() + ((df + 1.0) ** 2).mean() + cfg.gp_weight * gp
+                    + cfg.logit_reg * logit_w + cfg.weight_decay * all_w)
             self.opt.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(self.disc.parameters(), cfg.grad_clip)

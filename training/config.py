@@ -147,6 +147,12 @@ class AMPConfig:
     replay_size: int = 8192
     """Policy windows kept for the fake half of each batch."""
     grad_clip: float = 50.0
+    logit_reg: float = 0.05
+    """Penalty on the squared weights of the discriminator's output layer (AMP/ASE's logit
+    regularisation): keeps D from saturating at ±1, where the style reward is flat (session 3 measured
+    D(real) = +1.00, D(fake) = −1.00 without it). 0 turns it off."""
+    weight_decay: float = 1e-4
+    """L2 penalty on all discriminator weights (not the biases or the normaliser). 0 turns it off."""
 
 
 @dataclass
