@@ -59,6 +59,7 @@ from physhmr.sim.humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT
 from physhmr.sim.motion import Kinematics
 from physhmr.sim.observations import BodyState
 from physhmr.sim.physics_spec import PHYSICS_SPEC
+from physhmr.sim.shadow import RESET_LIFT, lifted_root
 from physhmr.sim.tomlconfig import merge_into, read_toml
 
 log = logging.getLogger("physhmr.runtime")
@@ -121,7 +122,7 @@ class PipelineConfig:
     """Ticks without a person before the standing-reference recovery starts."""
     blend_ticks: int = 10
     """Ticks over which the reference (re-acquire) and the output (reset) are blended."""
-    reset_lift: float = 0.03
+    reset_lift: float = RESET_LIFT
     """Clearance (m) above the floor of the lowest keypoint site after a fall reset."""
     teleport_distance: float = 0.5
     """A person (re)acquired farther than this (m, horizontally) from the avatar: the avatar is
@@ -908,8 +909,8 @@ class Pipeline:
     def _reset_to(self, target: Pose, before: Pose, why: str = "fall/divergence") -> None:
         """Teleport to ``target`` lifted clear of the floor; the output blends from ``before``."""
         _, _, sites = self.fk(target.root_pos[None], target.root_quat[None], target.hinges[None])
-        lift = max(0.0, self.cfg.reset_lift + 0.012 - float(sites[0, :, 2].min()))
-        pos = target.root_pos + np.array([0.0, 0.0, lift])
+        pos = lifted_root(target.root_pos, float(sites[0, :, 2].min()), self.cfg.reset_lift)
+        lift = float(pos[2] - target.root_pos[2])
         hinges = np.clip(target.hinges, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
         self.sim.reset_pose(pos, target.root_quat, hinges)
         self._targets = hinges.copy()

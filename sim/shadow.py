@@ -227,6 +227,22 @@ class VecShadowSim:
         return self.batch.get_data(int(i))
 
 
+RESET_LIFT = 0.03
+"""Clearance (m) above the floor of the lowest keypoint site after a fall reset (the runtime's default)."""
+SITE_SOLE = 0.012
+"""The keypoint sites' height above the sole they sit on (m) that the reset clearance adds."""
+
+
+def lifted_root(root_pos: np.ndarray, site_z_min: np.ndarray | float, lift: float = RESET_LIFT) -> np.ndarray:
+    """Root position(s) (..., 3) raised (never lowered) so that the lowest keypoint site, now at
+    ``site_z_min`` (...), clears the floor by ``lift`` + :data:`SITE_SOLE`: the pose a fall reset puts
+    the humanoid in (runtime, quality harness and the student's runtime-reset episodes)."""
+    root_pos = np.array(root_pos, np.float64)
+    up = np.maximum(0.0, lift + SITE_SOLE - np.asarray(site_z_min, np.float64))
+    root_pos[..., 2] += up
+    return root_pos
+
+
 def pd_targets_for_trajectory(hinges: np.ndarray, fps: float, lead: int = 1) -> np.ndarray:
     """PD targets that make the position actuators track a hinge trajectory (T, 69).
 

@@ -178,7 +178,8 @@ def _env(tmp_path, **student):
     cfg = tiny_cfg(tmp_path, make_teacher_checkpoint(tmp_path / "t.pt", action_scale=0.3, base="pd_ff"), **student)
     cs = clips()
     bank = ReferenceBank.from_clips(cs)
-    streams = StreamCache(cs, CausalEncoder(ENCODER), 2, seed=3, root_estimate=student.get("guidance") == "root3d")
+    streams = StreamCache(cs, CausalEncoder(ENCODER), 2, seed=3, root_estimate=student.get("guidance") == "root3d",
+                          kin_pose=student.get("runtime_reset", 0) > 0)
     env = StudentEnv(bank, cfg.env, cfg.reward, cfg.student, cfg.weights, Teacher(cfg.student.teacher_checkpoint),
                      streams, seed=0)
     return env, bank
@@ -270,12 +271,53 @@ def test_root_estimate_of_the_stream_is_the_runtimes_kin(tmp_path):
     seen = np.array([k.valid for k in ks]) | (np.arange(len(ks)) > np.argmax([k.valid for k in ks]))
     np.testing.assert_allclose(so.root_estimate[seen], want[seen], atol=1e-3)
     assert stream_obs(st, CausalEncoder(ENCODER)).root_estimate is None  # only built when asked
+    # the reset poses: Kin's whole estimate at each tick, the same frames (NaN before Kin's first estimate)
+    kp = stream_obs(st, CausalEncoder(ENCODER), kin_pose=True).kin_pose
+    valid = np.isfinite(kp[2][:, 0])
+    assert valid.sum() > len(valid) // 2
+    np.testing.assert_allclose(kp[0][valid], want[valid], atol=1e-3)
+    np.testing.assert_allclose(kp[2][valid], np.array([k.hinges for k in ks])[valid], atol=1e-4)
+    dots = np.abs((kp[1][valid] * np.array([k.root_quat for k in ks])[valid]).sum(-1))
+    np.testing.assert_allclose(dots, 1.0, atol=1e-5)
 
     env, _ = _env(tmp_path, guidance="root3d")
     o = env.reset()["student"]
     sl = obs_spec.STUDENT.slices()
     r = o[:, sl["rays"]]
     assert np.abs(r[:, :3]).max() > 0 and not r[:, 3:].any() and not o[:, sl["ray_conf"]].any()
+
+
+@needs_encoder
+def test_runtime_reset_episodes_start_at_kins_pose_at_rest_and_lifted(tmp_path):
+    """student.runtime_reset = 1: every episode (where Kin has an estimate) starts as the runtime's fall
+    reset does; 0: reference-state initialisation with the reference's velocities."""
+    from physhmr.sim.shadow import RESET_LIFT, SITE_SOLE
+
+    env, bank = _env(tmp_path, runtime_reset=1.0)
+    env.reset()
+    kin = np.array([env.stream[i].kin_pose[2][min(int(env.frame[i]), len(env.stream[i].kin_pose[2]) - 1)]
+                    for i in range(env.n)])
+    ok = np.isfinite(kin[:, 0])
+    assert ok.any() and env.runtime_resets == ok.sum()
+    np.testing.assert_allclose(env.sim.hinge_pos[ok], np.clip(kin[ok], sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]),
+                               atol=1e-9)
+    assert np.abs(env.sim.hinge_vel[ok]).max() == 0.0 and np.abs(env.sim.body_vel[ok]).max() == 0.0
+    assert (env.sim.site_pos[ok][:, :, 2].min(-1) >= RESET_LIFT + SITE_SOLE - 1e-6).all()
+    g = bank.index(env.clip, env.frame)
+    assert not np.allclose(env.sim.hinge_pos[ok], bank.hinges[g][ok], atol=1e-3)  # not the reference pose
+
+    env0, bank0 = _env(tmp_path, runtime_reset=0.0)
+    env0.reset()
+    g = bank0.index(env0.clip, env0.frame)
+    np.testing.assert_allclose(env0.sim.hinge_pos, bank0.hinges[g], atol=1e-9)
+    assert env0.runtime_resets == 0 and np.abs(env0.sim.hinge_vel).max() > 0
+
+    env1, bank1 = _env(tmp_path, rest_start=1.0)  # the reference pose at rest, lifted like a reset
+    env1.reset()
+    g = bank1.index(env1.clip, env1.frame)
+    np.testing.assert_allclose(env1.sim.hinge_pos, bank1.hinges[g], atol=1e-9)
+    assert env1.rest_starts == env1.n and np.abs(env1.sim.hinge_vel).max() == 0.0
+    assert (env1.sim.site_pos[:, :, 2].min(-1) >= RESET_LIFT + SITE_SOLE - 1e-6).all()
 
 
 # ----------------------------------------------------------------------------- rewards, AMP, PPO

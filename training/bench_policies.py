@@ -67,8 +67,9 @@ class _Sim:
         self.resets = 0
 
     def reset_to(self, k) -> None:
-        lift = 0.03 + 0.012 - float(np.asarray(k.site_pos)[:, 2].min())
-        pos = np.asarray(k.root_pos, np.float64) + np.array([0.0, 0.0, max(0.0, lift)])
+        from physhmr.sim.shadow import lifted_root
+
+        pos = lifted_root(k.root_pos, float(np.asarray(k.site_pos)[:, 2].min()))
         self.sim.reset_pose(pos, k.root_quat, np.clip(k.hinges, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]))
 
     def step(self, targets, k) -> np.ndarray:

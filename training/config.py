@@ -213,6 +213,19 @@ class StudentSettings:
     """Streams kept in memory (least recently used dropped)."""
     termination_distance: float = 0.5
     """Early termination distance (m) for the student (the teacher's is env.termination_distance)."""
+    runtime_reset: float = 0.0
+    """Share of episodes that start the way the runtime resets the humanoid after a fall: Kin's pose
+    estimate of that tick from the episode's stream (its root, root rotation and hinges, the runtime's
+    estimators run causally over the stream), at rest, lifted clear of the floor
+    (``sim.shadow.lifted_root``); the rest start at the reference state with its velocities (RSI).
+    Measured (session 4, the harness's 16 walks): the committed student fell 25 times from Kin-pose
+    resets at rest, 14 from reference poses at rest, 7 from reference states with their velocities.
+    But Kin's estimate is 0.1-0.25 m off the reference root (0.2-0.4 m worst body), so with the 0.5 m
+    termination such episodes end within ~7 ticks even with the teacher acting (98 % fail), and Kin
+    over every stream costs ~6 s a stream; ``rest_start`` is the variant that trains."""
+    rest_start: float = 0.0
+    """Share of episodes that start at the reference pose at rest (zero velocities), lifted clear of the
+    floor like a fall reset: the part of the runtime's reset the teacher can recover from."""
 
 
 @dataclass

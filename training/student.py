@@ -109,7 +109,8 @@ class StudentRunner(RunnerBase):
         self.encoder_dir = enc_dir
         self.streams = StreamCache(self.clips, self.encoder, cfg.student.streams_per_clip,
                                    noise=Noise(model=NoiseModel.load()), max_streams=cfg.student.max_streams,
-                                   seed=cfg.student.stream_seed, root_estimate=cfg.student.guidance == "root3d")
+                                   seed=cfg.student.stream_seed, root_estimate=cfg.student.guidance == "root3d",
+                                   kin_pose=cfg.student.runtime_reset > 0)
         self.env = StudentEnv(self.bank, cfg.env, cfg.reward, cfg.student, cfg.weights, self.teacher, self.streams,
                               seed=cfg.run.seed)
         n = cfg.env.num_envs

@@ -46,6 +46,9 @@ class StreamObs:
     T_hat_c2w: np.ndarray  # (4, 4)
     delay: int
     root_estimate: np.ndarray | None = None  # (T, 3) Kin's world root (the "root3d" guidance), when asked
+    kin_pose: tuple | None = None
+    """(root_pos (T, 3), root_quat (T, 4), hinges (T, 69)) Kin's estimate shown at each tick (NaN before its
+    first), when asked: the pose the runtime resets the humanoid to (``student.runtime_reset``)."""
 
     @property
     def nbytes(self) -> int:
@@ -67,7 +70,7 @@ def newest_at_or_before(ok: np.ndarray, delay: int) -> np.ndarray:
 
 
 def build_stream_obs(clip, key: tuple, encoder, cams: CameraDistribution | None = None,
-                     noise: Noise | None = None, root_estimate: bool = False) -> StreamObs:
+                     noise: Noise | None = None, root_estimate: bool = False, kin_pose: bool = False) -> StreamObs:
     """Stream ``key`` = (camera, noise seed) of ``clip`` through the encoder (see the module docstring).
     Where the runtime's static-camera estimate fails on a drawn view (it would fall back to a default
     camera), the stream is redrawn from the next seed (``MAX_CAMERA_TRIES``)."""
@@ -82,11 +85,12 @@ def build_stream_obs(clip, key: tuple, encoder, cams: CameraDistribution | None 
     if st is None:
         raise RuntimeError(f"stream {key} of clip {clip.name!r}: the camera estimate failed {MAX_CAMERA_TRIES} times "
                            f"({last})")
-    return stream_obs(st, encoder, (clip.name,) + tuple(key), root_estimate=root_estimate)
+    return stream_obs(st, encoder, (clip.name,) + tuple(key), root_estimate=root_estimate, kin_pose=kin_pose)
 
 
-def kin_root_per_frame(st, enc: dict, kin_config=None) -> np.ndarray:
-    """(T, 3) the runtime's Kin root position after each received frame of ``st`` (NaN before the first),
+def kin_per_frame(st, enc: dict, kin_config=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The runtime's Kin estimate after each received frame of ``st``: root position (T, 3), root
+    quaternion (T, 4) and hinges (T, 69), NaN before the first estimate (held over frames without one),
     with the encoder's outputs ``enc`` of the received frames (``CausalEncoder.run_sequence``): Kin as
     the runtime runs it, causal, frame by frame."""
     from physhmr.runtime.kin import EncoderPose, KinematicEstimator, default_config
@@ -96,21 +100,38 @@ def kin_root_per_frame(st, enc: dict, kin_config=None) -> np.ndarray:
 
     kin = KinematicEstimator(_camera(st), kin_config or default_config())
     T = len(st.received)
-    out = np.full((T, 3), np.nan)
+    pos, quat, hinges = np.full((T, 3), np.nan), np.full((T, 4), np.nan), np.full((T, sk.NUM_HINGES), np.nan)
     row = -1
     for t in range(T):
         if not st.received[t]:
+            if t:
+                pos[t], quat[t], hinges[t] = pos[t - 1], quat[t - 1], hinges[t - 1]
             continue
         row += 1
         pr = _pose_frames(st, t)
         eo = EncoderPose(enc["root_rot"][row], enc["local_rot"][row]) if pr.found else None
-        out[t] = kin.update(pr, t * PHYSICS_SPEC.control_dt, encoder_out=eo).root_pos
+        f = kin.update(pr, t * PHYSICS_SPEC.control_dt, encoder_out=eo)
+        pos[t], quat[t], hinges[t] = f.root_pos, f.root_quat, f.hinges
+    return pos, quat, hinges
+
+
+def kin_root_per_frame(st, enc: dict, kin_config=None) -> np.ndarray:
+    """(T, 3) Kin's root position after each received frame (:func:`kin_per_frame`)."""
+    return kin_per_frame(st, enc, kin_config)[0]
+
+
+def _held_from_first(per_frame: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """``per_frame`` shown at ticks via index ``j``; ticks before Kin's first estimate take that first one."""
+    out = per_frame[j].copy()
+    first = np.nonzero(np.isfinite(per_frame.reshape(len(per_frame), -1)[:, 0]))[0]
+    out[~np.isfinite(out.reshape(len(out), -1)[:, 0])] = per_frame[first[0]] if len(first) else 0.0
     return out
 
 
-def stream_obs(st, encoder, key: tuple = (), root_estimate: bool = False) -> StreamObs:
+def stream_obs(st, encoder, key: tuple = (), root_estimate: bool = False, kin_pose: bool = False) -> StreamObs:
     """Per-tick student inputs of a ready ``synthetic.Stream`` (the benchmark's streams come this way).
-    ``root_estimate``: also Kin's root at each tick (the "root3d" guidance's input)."""
+    ``root_estimate``: also Kin's root at each tick (the "root3d" guidance's input); ``kin_pose``: also
+    Kin's whole pose at each tick (what the runtime resets the humanoid to after a fall)."""
     x = st.encoder_inputs()
     rows = np.nonzero(st.received)[0]
     enc = encoder.run_sequence(x[rows])
@@ -121,18 +142,21 @@ def stream_obs(st, encoder, key: tuple = (), root_estimate: bool = False) -> Str
     conf = st.confidence[:, sk.RAY_SITE_BLAZEPOSE]
     ray_conf = conf[jf].astype(np.float32)
     ray_conf[~(st.received & st.found)[jf]] = 0.0  # no person seen yet
-    root = None
-    if root_estimate:
-        per_frame = kin_root_per_frame(st, enc)
-        root = per_frame[j]
-        first = np.nonzero(np.isfinite(per_frame[:, 0]))[0]
-        root[~np.isfinite(root[:, 0])] = per_frame[first[0]] if len(first) else 0.0  # before Kin's first estimate
-        root = root.astype(np.float32)
+    root = pose = None
+    if root_estimate or kin_pose:
+        kp, kq, kh = kin_per_frame(st, enc)
+        if root_estimate:
+            root = _held_from_first(kp, j).astype(np.float32)
+        if kin_pose:
+            ok = np.isfinite(kh[j, 0])  # False before Kin's first estimate (no reset pose there)
+            pose = (np.where(ok[:, None], kp[j], np.nan).astype(np.float32),
+                    np.where(ok[:, None], kq[j], np.nan).astype(np.float32),
+                    np.where(ok[:, None], kh[j], np.nan).astype(np.float32))
     return StreamObs(key=tuple(key), feature=np.asarray(enc["feature"][pos[j]], np.float32),
                      root_rot_next_cam=np.asarray(enc["root_rot_next"][pos[j]], np.float32),
                      ray_px=px[jf].astype(np.float32), ray_conf=ray_conf,
                      K=np.asarray(st.K, np.float64), T_hat_c2w=np.asarray(st.T_hat_c2w, np.float64), delay=st.delay,
-                     root_estimate=root)
+                     root_estimate=root, kin_pose=pose)
 
 
 class StreamCache:
@@ -141,7 +165,7 @@ class StreamCache:
 
     def __init__(self, clips, encoder, streams_per_clip: int, noise: Noise | None = None,
                  cams: CameraDistribution | None = None, max_streams: int = 2048, seed: int = 0,
-                 root_estimate: bool = False):
+                 root_estimate: bool = False, kin_pose: bool = False):
         if streams_per_clip < 1:
             raise ValueError(f"student.streams_per_clip must be >= 1, got {streams_per_clip}")
         self.clips = list(clips)
@@ -152,6 +176,7 @@ class StreamCache:
         self.max = max_streams
         self.seed = seed
         self.root_estimate = root_estimate
+        self.kin_pose = kin_pose
         self.cache: OrderedDict[tuple, StreamObs] = OrderedDict()
         self.built = 0
 
@@ -162,7 +187,7 @@ class StreamCache:
             self.cache.move_to_end(key)
             return hit
         so = build_stream_obs(self.clips[clip], (k, self.seed), self.encoder, self.cams, self.noise,
-                              root_estimate=self.root_estimate)
+                              root_estimate=self.root_estimate, kin_pose=self.kin_pose)
         self.built += 1
         self.cache[key] = so
         while len(self.cache) > self.max:
