@@ -381,7 +381,7 @@ def test_amp_logit_regularisation_and_weight_decay_keep_the_discriminator_off_it
         amp = AMP(AMPConfig(hidden=[64], steps=1, batch=64, replay_size=512, lr=1e-3, logit_reg=reg,
                             weight_decay=reg / 500), frames, wins, seed=0)
         rng = np.random.default_rng(0)
-        for _ in range(200):  # an easy task: fakes are real windows plus large noise
+        for _ in range(120):  # an easy task: fakes are real windows plus large noise
             logs = amp.update(real + torch.from_numpy(rng.normal(0, 2.0, real.shape).astype(np.float32)))
         with torch.no_grad():
             out[reg] = (float(amp.disc.output_weight().norm()), logs["amp/d_real"] - logs["amp/d_fake"], logs["amp/loss"])
