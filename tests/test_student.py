@@ -39,8 +39,8 @@ def make_teacher_checkpoint(path: Path, action_scale: float = 0.2, base: str = "
     return path
 
 
-def tiny_cfg(tmp_path: Path, teacher: Path, **student) -> StudentConfig:
-    over = {"env": {"num_envs": 4, "nthread": 1, "episode_steps": 60},
+def tiny_cfg(tmp_path: Path, teacher: Path, env: dict | None = None, **student) -> StudentConfig:
+    over = {"env": {"num_envs": 4, "nthread": 1, "episode_steps": 60, **(env or {})},
             "ppo": {"horizon": 8, "epochs": 2, "minibatches": 2, "lr": 1e-3, "actor_hidden": [64], "critic_hidden": [32],
                     "critic_warmup_iters": 1},
             "run": {"out_dir": str(tmp_path / "run"), "seed_checkpoint": ""},
@@ -169,13 +169,13 @@ def test_teacher_scale_and_base_come_from_its_checkpoint(tmp_path):
         Teacher(tmp_path / "missing.pt")
 
 
-def _env(tmp_path, **student):
+def _env(tmp_path, env: dict | None = None, **student):
     from physhmr.runtime.encoder import CausalEncoder
     from physhmr.training.reference import ReferenceBank
     from physhmr.training.student_env import StudentEnv, Teacher
     from physhmr.training.student_streams import StreamCache
 
-    cfg = tiny_cfg(tmp_path, make_teacher_checkpoint(tmp_path / "t.pt", action_scale=0.3, base="pd_ff"), **student)
+    cfg = tiny_cfg(tmp_path, make_teacher_checkpoint(tmp_path / "t.pt", action_scale=0.3, base="pd_ff"), env, **student)
     cs = clips()
     bank = ReferenceBank.from_clips(cs)
     streams = StreamCache(cs, CausalEncoder(ENCODER), 2, seed=3, root_estimate=student.get("guidance") == "root3d",
@@ -312,7 +312,7 @@ def test_runtime_reset_episodes_start_at_kins_pose_at_rest_and_lifted(tmp_path):
     np.testing.assert_allclose(env0.sim.hinge_pos, bank0.hinges[g], atol=1e-9)
     assert env0.runtime_resets == 0 and np.abs(env0.sim.hinge_vel).max() > 0
 
-    env1, bank1 = _env(tmp_path, rest_start=1.0)  # the reference pose at rest, lifted like a reset
+    env1, bank1 = _env(tmp_path, env={"rest_start": 1.0})  # the reference pose at rest, lifted like a reset
     env1.reset()
     g = bank1.index(env1.clip, env1.frame)
     np.testing.assert_allclose(env1.sim.hinge_pos, bank1.hinges[g], atol=1e-9)

@@ -60,6 +60,35 @@ def test_early_termination_when_far_from_reference(bank):
     assert np.all(env.fail_ema > 0.5)  # hard-negative weights went up
 
 
+def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
+    from physhmr.sim.shadow import RESET_LIFT, SITE_SOLE
+
+    cfg = _cfg("/tmp/unused")
+    cfg.env.rest_start, cfg.env.termination_distance = 1.0, 1e-4  # any step ends an episode ...
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    g = bank.index(env.clip, env.frame)
+    np.testing.assert_allclose(env.sim.hinge_pos, bank.hinges[g], atol=1e-9)  # the reference pose
+    assert np.abs(env.sim.hinge_vel).max() == 0.0 and env.rest_starts == 8
+    assert (env.sim.site_pos[:, :, 2].min(-1) >= RESET_LIFT + SITE_SOLE - 1e-6).all()
+    _, _, done, _ = env.step(np.zeros((8, 69)))
+    assert done.all()  # ... without a grace period
+    cfg.env.rest_grace_steps = 5  # ... and only after 5 steps with one
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    restarted = np.zeros(8, bool)  # episodes that reached their clip's end (a time-out) and began again
+    for k in range(6):
+        _, _, done, info = env.step(np.zeros((8, 69)))
+        if k < 5:
+            assert not info["terminated"].any()
+            restarted |= done
+    assert (~restarted).any() and info["terminated"][~restarted].all()
+    cfg.env.rest_start = 0.0  # RSI: the reference's velocities, no grace
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    assert np.abs(env.sim.hinge_vel).max() > 0 and env.rest_starts == 0 and not env.grace.any()
+
+
 def test_runner_checkpoint_resume_and_export(bank, tmp_path):
     r = TeacherRunner(_cfg(tmp_path, max_iters=3), bank=bank, quiet=True)
     r.train()

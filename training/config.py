@@ -62,6 +62,13 @@ class EnvConfig:
     """... and at least this many iterations were spent on the stage."""
     init_noise: float = 0.0
     """Std of Gaussian noise (rad) added to hinge angles at reference-state initialisation."""
+    rest_start: float = 0.0
+    """Share of episodes that start at the reference pose at rest (zero velocities), lifted clear of the
+    floor like a fall reset (``sim.shadow.lifted_root``): the recovery the runtime needs after a reset.
+    Measured (session 4): session 3's teacher, started so, ended 91 % of its episodes within 16 ticks."""
+    rest_grace_steps: int = 0
+    """Control steps after a rest start (or a student runtime-style reset) during which the distance
+    termination is off (divergence still ends the episode): time to catch up with the moving reference."""
 
 
 @dataclass
@@ -222,10 +229,8 @@ class StudentSettings:
     resets at rest, 14 from reference poses at rest, 7 from reference states with their velocities.
     But Kin's estimate is 0.1-0.25 m off the reference root (0.2-0.4 m worst body), so with the 0.5 m
     termination such episodes end within ~7 ticks even with the teacher acting (98 % fail), and Kin
-    over every stream costs ~6 s a stream; ``rest_start`` is the variant that trains."""
-    rest_start: float = 0.0
-    """Share of episodes that start at the reference pose at rest (zero velocities), lifted clear of the
-    floor like a fall reset: the part of the runtime's reset the teacher can recover from."""
+    over every stream costs ~6 s a stream.  ``env.rest_start`` / ``env.rest_grace_steps`` train the
+    recovery (the teacher first)."""
 
 
 @dataclass

@@ -52,6 +52,10 @@ class ImitationEnv:
         self.frame = np.zeros(self.n, np.int64)
         self.steps = np.zeros(self.n, np.int64)
         self.ret = np.zeros(self.n)
+        self.grace = np.zeros(self.n, np.int64)
+        """Per env: the distance termination is off while ``steps`` <= this (rest starts)."""
+        self.rest_starts = 0
+        """Episodes started at the reference pose at rest (``env.rest_start``) so far."""
         self.fail_ema = np.full(bank.num_clips, 0.5)
         self.set_active_clips(np.arange(bank.num_clips) if clip_ids is None else clip_ids)
         self.scale = cfg.action_scale * sk.ACTION_SCALE
@@ -91,6 +95,27 @@ class ImitationEnv:
         self.sim.reset(ids, self.bank.body_pos[g, 0], self.bank.body_quat[g, 0], hinges,
                        root_linvel=self.bank.body_vel[g, 0], root_angvel=self.bank.body_angvel[g, 0],
                        hinge_vel=self.bank.dof_vel[g])
+        self.grace[ids] = 0
+        if self.cfg.rest_start > 0:  # (no draw otherwise: existing runs keep their random streams)
+            self.start_at_rest(ids[self.rng.random(len(ids)) < self.cfg.rest_start])
+
+    def start_at_rest(self, ids: np.ndarray, root_pos=None, root_quat=None, hinges=None) -> None:
+        """Put ``ids`` at rest, lifted clear of the floor like a fall reset, in their current pose or the
+        one given (the student's runtime-style resets); the distance termination waits
+        ``env.rest_grace_steps``."""
+        from physhmr.sim.shadow import lifted_root
+
+        ids = np.asarray(ids, np.int64)
+        if len(ids) == 0:
+            return
+        pos = self.sim.root_pos[ids] if root_pos is None else np.asarray(root_pos, np.float64)
+        quat = self.sim.root_quat[ids] if root_quat is None else np.asarray(root_quat, np.float64)
+        hinges = self.sim.hinge_pos[ids] if hinges is None else np.asarray(hinges, np.float64)
+        self.sim.reset(ids, pos, quat, hinges)
+        self.sim.reset(ids, lifted_root(pos, self.sim.site_pos[ids][:, :, 2].min(-1)), quat, hinges)
+        self.grace[ids] = self.cfg.rest_grace_steps
+        if root_pos is None:
+            self.rest_starts += len(ids)
 
     def reset(self) -> np.ndarray:
         self._reset_envs(np.arange(self.n))
@@ -144,7 +169,8 @@ class ImitationEnv:
         terms = self.reward_terms(sim, ref)
         reward = sum(terms.values())
         reward = np.where(diverged, 0.0, reward)
-        terminated = (max_body_distance(sim, ref) > self.cfg.termination_distance) | diverged
+        far = max_body_distance(sim, ref) > self.cfg.termination_distance
+        terminated = (far & (self.steps > self.grace)) | diverged
         clip_end = self.frame >= self.bank.lengths[self.clip] - 1
         time_out = ((self.steps >= self.cfg.episode_steps) | clip_end) & ~terminated
         done = terminated | time_out

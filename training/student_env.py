@@ -108,8 +108,6 @@ class StudentEnv(ImitationEnv):
         self.dt = PHYSICS_SPEC.control_dt
         self.runtime_resets = 0
         """Episodes started from a runtime-style reset (``student.runtime_reset``) so far."""
-        self.rest_starts = 0
-        """Episodes started at the reference pose at rest (``student.rest_start``) so far."""
 
     # ------------------------------------------------------------------ reset
     def _reset_envs(self, ids: np.ndarray) -> None:
@@ -119,19 +117,15 @@ class StudentEnv(ImitationEnv):
         ks = self.rng.integers(0, self.student_cfg.streams_per_clip, len(ids))
         for i, k in zip(ids, ks):
             self.stream[i] = self.streams.get(int(self.clip[i]), int(k))
-        share, rest = self.student_cfg.runtime_reset, self.student_cfg.rest_start
-        if share > 0 or rest > 0:
-            u = self.rng.random(len(ids))
-            self._runtime_reset(ids[u < share])
-            self._rest_start(ids[(u >= share) & (u < share + rest)])
+        share = self.student_cfg.runtime_reset
+        if share > 0:
+            self._runtime_reset(ids[self.rng.random(len(ids)) < share])
         self.prev_vel[ids] = self.sim.hinge_vel[ids]
         self.amp_hist[ids] = self.real_amp[window_indices(self.bank, self.clip[ids], self.frame[ids])]
 
     def _runtime_reset(self, ids: np.ndarray) -> None:
         """Start ``ids`` as the runtime restarts the humanoid after a fall: Kin's pose of this tick from the
         episode's stream, at rest, lifted clear of the floor (envs where Kin has no estimate yet keep RSI)."""
-        from physhmr.sim.shadow import lifted_root
-
         rows = []
         for i in ids:
             kp = self.stream[i].kin_pose
@@ -146,19 +140,8 @@ class StudentEnv(ImitationEnv):
         pos = np.array([r[1] for r in rows], np.float64)
         quat = np.array([r[2] for r in rows], np.float64)
         hinges = np.clip(np.array([r[3] for r in rows], np.float64), sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
-        self.sim.reset(sel, pos, quat, hinges)
-        self.sim.reset(sel, lifted_root(pos, self.sim.site_pos[sel][:, :, 2].min(-1)), quat, hinges)
+        self.start_at_rest(sel, pos, quat, hinges)
         self.runtime_resets += len(sel)
-
-    def _rest_start(self, ids: np.ndarray) -> None:
-        """Start ``ids`` at their reference pose at rest, lifted clear of the floor like a fall reset."""
-        from physhmr.sim.shadow import lifted_root
-
-        if len(ids) == 0:
-            return
-        pos, quat, hinges = self.sim.root_pos[ids], self.sim.root_quat[ids], self.sim.hinge_pos[ids]
-        self.sim.reset(ids, lifted_root(pos, self.sim.site_pos[ids][:, :, 2].min(-1)), quat, hinges)
-        self.rest_starts += len(ids)
 
     # ------------------------------------------------------------------ observations
     def stream_inputs(self):
