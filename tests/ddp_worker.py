@@ -26,8 +26,15 @@ def main(out_dir: str) -> None:
     flat = torch.cat([p.detach().reshape(-1) for p in r.model.parameters()] + [r.model.obs_norm.mean.float()])
     digest = hashlib.sha256(flat.numpy().tobytes()).hexdigest()
     Path(out_dir, f"rank{dist.get_rank()}.sha").write_text(digest)
+    dist.barrier()
     dist.destroy_process_group()
 
 
 if __name__ == "__main__":
     main(sys.argv[1])
+    # Leave without the interpreter's teardown: under load, a native thread pool torn down in the
+    # wrong order at exit aborted one rank ("terminate called without an active exception") after its
+    # work was done and written (seen once in session 4's CI); the test checks the written digests.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
