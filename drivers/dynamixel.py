@@ -21,6 +21,12 @@ import time
 import dynamixel_sdk as sdk
 import serial
 
+try:
+    import termios
+    _TERMIOS_ERRORS: tuple = (termios.error,)
+except ImportError:  # not POSIX
+    _TERMIOS_ERRORS = ()
+
 from . import dynamixel_tables as dxt
 from .base import Driver, DriverError, Feedback, Mode, MotorCommand
 from .rig import RigConfig
@@ -53,7 +59,8 @@ class MonotonicPortHandler(sdk.PortHandler):
         self._check_open()
         try:
             return fn(*a)
-        except (TypeError, ValueError, AttributeError) as e:
+        except (TypeError, ValueError, AttributeError) + _TERMIOS_ERRORS as e:
+            # closed mid-call (a stale descriptor: termios.error EBADF is not an OSError)
             raise OSError(f"{self.port_name}: serial port is closed ({e})") from None
 
     def clearPort(self):  # noqa: N802

@@ -173,6 +173,19 @@ def test_lost_port_raises_bus_lost(rig):
     assert e.value.bus_lost
     drv.close()
     fake.stop()
+    # closed between the driver's check and the call: the descriptor goes stale under pyserial (tcflush
+    # raises termios.error, not an OSError) — still a lost bus, not an internal error
+    import os
+
+    fake, drv = start(rig)
+    drv.connect()
+    os.close(drv.port.ser.fd)
+    with pytest.raises(DriverError) as e:
+        drv.read()
+    assert e.value.bus_lost
+    drv.port.ser.fd = None  # already closed above: pyserial must not close a reused descriptor number
+    drv.close()
+    fake.stop()
     bad = DynamixelDriver(rig.with_port("/dev/does-not-exist"))
     with pytest.raises(DriverError, match=r"/dev/does-not-exist: cannot open the Dynamixel port") as e:
         bad.connect()
