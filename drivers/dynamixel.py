@@ -21,15 +21,15 @@ import time
 import dynamixel_sdk as sdk
 import serial
 
+from . import dynamixel_tables as dxt
+from .base import Driver, DriverError, Feedback, Mode, MotorCommand
+from .rig import RigConfig
+
 try:
     import termios
     _TERMIOS_ERRORS: tuple = (termios.error,)
 except ImportError:  # not POSIX
     _TERMIOS_ERRORS = ()
-
-from . import dynamixel_tables as dxt
-from .base import Driver, DriverError, Feedback, Mode, MotorCommand
-from .rig import RigConfig
 
 log = logging.getLogger("physhmr.drivers.dynamixel")
 REG = dxt.REG

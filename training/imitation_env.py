@@ -97,7 +97,9 @@ class ImitationEnv:
                        hinge_vel=self.bank.dof_vel[g])
         self.grace[ids] = 0
         if self.cfg.rest_start > 0:  # (no draw otherwise: existing runs keep their random streams)
-            self.start_at_rest(ids[self.rng.random(len(ids)) < self.cfg.rest_start])
+            rest = ids[self.rng.random(len(ids)) < self.cfg.rest_start]
+            self.start_at_rest(rest)
+            self.rest_starts += len(rest)
 
     def start_at_rest(self, ids: np.ndarray, root_pos=None, root_quat=None, hinges=None) -> None:
         """Put ``ids`` at rest, lifted clear of the floor like a fall reset, in their current pose or the
@@ -114,8 +116,6 @@ class ImitationEnv:
         self.sim.reset(ids, pos, quat, hinges)
         self.sim.reset(ids, lifted_root(pos, self.sim.site_pos[ids][:, :, 2].min(-1)), quat, hinges)
         self.grace[ids] = self.cfg.rest_grace_steps
-        if root_pos is None:
-            self.rest_starts += len(ids)
 
     def reset(self) -> np.ndarray:
         self._reset_envs(np.arange(self.n))

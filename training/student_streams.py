@@ -115,19 +115,6 @@ def kin_per_frame(st, enc: dict, kin_config=None) -> tuple[np.ndarray, np.ndarra
     return pos, quat, hinges
 
 
-def kin_root_per_frame(st, enc: dict, kin_config=None) -> np.ndarray:
-    """(T, 3) Kin's root position after each received frame (:func:`kin_per_frame`)."""
-    return kin_per_frame(st, enc, kin_config)[0]
-
-
-def _held_from_first(per_frame: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """``per_frame`` shown at ticks via index ``j``; ticks before Kin's first estimate take that first one."""
-    out = per_frame[j].copy()
-    first = np.nonzero(np.isfinite(per_frame.reshape(len(per_frame), -1)[:, 0]))[0]
-    out[~np.isfinite(out.reshape(len(out), -1)[:, 0])] = per_frame[first[0]] if len(first) else 0.0
-    return out
-
-
 def stream_obs(st, encoder, key: tuple = (), root_estimate: bool = False, kin_pose: bool = False) -> StreamObs:
     """Per-tick student inputs of a ready ``synthetic.Stream`` (the benchmark's streams come this way).
     ``root_estimate``: also Kin's root at each tick (the "root3d" guidance's input); ``kin_pose``: also
@@ -146,12 +133,12 @@ def stream_obs(st, encoder, key: tuple = (), root_estimate: bool = False, kin_po
     if root_estimate or kin_pose:
         kp, kq, kh = kin_per_frame(st, enc)
         if root_estimate:
-            root = _held_from_first(kp, j).astype(np.float32)
-        if kin_pose:
-            ok = np.isfinite(kh[j, 0])  # False before Kin's first estimate (no reset pose there)
-            pose = (np.where(ok[:, None], kp[j], np.nan).astype(np.float32),
-                    np.where(ok[:, None], kq[j], np.nan).astype(np.float32),
-                    np.where(ok[:, None], kh[j], np.nan).astype(np.float32))
+            root = kp[j]
+            first = np.nonzero(np.isfinite(kp[:, 0]))[0]
+            root[~np.isfinite(root[:, 0])] = kp[first[0]] if len(first) else 0.0  # before Kin's first estimate
+            root = root.astype(np.float32)
+        if kin_pose:  # NaN rows (all three) before Kin's first estimate: no reset pose there
+            pose = (kp[j].astype(np.float32), kq[j].astype(np.float32), kh[j].astype(np.float32))
     return StreamObs(key=tuple(key), feature=np.asarray(enc["feature"][pos[j]], np.float32),
                      root_rot_next_cam=np.asarray(enc["root_rot_next"][pos[j]], np.float32),
                      ray_px=px[jf].astype(np.float32), ray_conf=ray_conf,
