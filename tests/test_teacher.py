@@ -83,6 +83,14 @@ def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
             assert not info["terminated"].any()
             restarted |= done
     assert (~restarted).any() and info["terminated"][~restarted].all()
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)  # a fall ends the episode inside the grace
+    env.reset()
+    pos, quat, hinges = env.sim.root_pos.copy(), env.sim.root_quat.copy(), env.sim.hinge_pos.copy()
+    pos[:4, 2] = 0.2  # lying on its side
+    quat[:4] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0]
+    env.sim.reset(np.arange(4), pos[:4], quat[:4], hinges[:4])
+    _, _, done, info = env.step(np.zeros((8, 69)))
+    assert info["terminated"][:4].all() and not info["terminated"][4:].any()
     cfg.env.rest_start = 0.0  # RSI: the reference's velocities, no grace
     env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
     env.reset()

@@ -68,7 +68,8 @@ class EnvConfig:
     Measured (session 4): session 3's teacher, started so, ended 91 % of its episodes within 16 ticks."""
     rest_grace_steps: int = 0
     """Control steps after a rest start (or a student runtime-style reset) during which the distance
-    termination is off (divergence still ends the episode): time to catch up with the moving reference."""
+    termination is off (a fall, ``ShadowSim.fallen``, or divergence still ends the episode): time to catch up
+    with the moving reference."""
 
 
 @dataclass

@@ -170,7 +170,9 @@ class ImitationEnv:
         reward = sum(terms.values())
         reward = np.where(diverged, 0.0, reward)
         far = max_body_distance(sim, ref) > self.cfg.termination_distance
-        terminated = (far & (self.steps > self.grace)) | diverged
+        # a fall ends a rest-start episode even inside its grace (else it lies there until the grace ends)
+        fell = self.sim.fallen() & (self.grace > 0)
+        terminated = (far & (self.steps > self.grace)) | fell | diverged
         clip_end = self.frame >= self.bank.lengths[self.clip] - 1
         time_out = ((self.steps >= self.cfg.episode_steps) | clip_end) & ~terminated
         done = terminated | time_out
