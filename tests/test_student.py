@@ -564,7 +564,7 @@ def test_config_base_chain(tmp_path):
         load_config(tmp_path / "c.toml", cls=StudentConfig)
 
 
-def test_log_rows_keep_the_files_columns(tmp_path):
+def test_log_rows_keep_the_files_columns_and_new_ones_extend_it(tmp_path):
     import csv
 
     from physhmr.training.runner import RunnerBase
@@ -575,9 +575,12 @@ def test_log_rows_keep_the_files_columns(tmp_path):
     r = LogOnly()
     r.rank, r.out = 0, tmp_path
     r.write_log({"iteration": 1, "a": 1.0})
-    r.write_log({"iteration": 2, "b": 5.0, "a": 2.0})  # a new column is dropped, never shifts the row
+    r.write_log({"iteration": 2, "b": 5.0, "a": 2.0})  # a new column extends the header, never shifts the row
+    r.write_log({"iteration": 3, "a": 3.0})
     rows = list(csv.DictReader(open(tmp_path / "log.csv")))
-    assert rows == [{"iteration": "1", "a": "1.0"}, {"iteration": "2", "a": "2.0"}]
+    assert rows == [{"iteration": "1", "a": "1.0", "b": ""}, {"iteration": "2", "a": "2.0", "b": "5.0"},
+                    {"iteration": "3", "a": "3.0", "b": ""}]
+    assert not list(tmp_path.glob("*.tmp"))
 
 
 def test_committed_default_bundle_is_the_runtimes_default():

@@ -91,10 +91,15 @@ def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
     env.sim.reset(np.arange(4), pos[:4], quat[:4], hinges[:4])
     _, _, done, info = env.step(np.zeros((8, 69)))
     assert info["terminated"][:4].all() and not info["terminated"][4:].any()
+    assert [e.rest for e in info["episodes"]] == [True] * 4  # logged as rest-start episodes
+    from physhmr.training.runner import rollout_columns
+    row = rollout_columns({}, 1, info["episodes"], 0.0)
+    assert row["episode/rest_count"] == 4 and row["episode/rest_failed"] == 1.0
     cfg.env.rest_start = 0.0  # RSI: the reference's velocities, no grace
     env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
     env.reset()
     assert np.abs(env.sim.hinge_vel).max() > 0 and env.rest_starts == 0 and not env.grace.any()
+    assert not env.at_rest.any()
 
 
 def test_runner_checkpoint_resume_and_export(bank, tmp_path):

@@ -37,6 +37,8 @@ class Episode:
     length: int
     failed: bool
     ret: float
+    rest: bool = False
+    """It began at rest (``env.rest_start``, or the student's runtime-style reset)."""
 
 
 class ImitationEnv:
@@ -54,6 +56,8 @@ class ImitationEnv:
         self.ret = np.zeros(self.n)
         self.grace = np.zeros(self.n, np.int64)
         """Per env: the distance termination is off while ``steps`` <= this (rest starts)."""
+        self.at_rest = np.zeros(self.n, bool)
+        """Per env: the current episode began at rest (:meth:`start_at_rest`)."""
         self.rest_starts = 0
         """Episodes started at the reference pose at rest (``env.rest_start``) so far."""
         self.fail_ema = np.full(bank.num_clips, 0.5)
@@ -96,6 +100,7 @@ class ImitationEnv:
                        root_linvel=self.bank.body_vel[g, 0], root_angvel=self.bank.body_angvel[g, 0],
                        hinge_vel=self.bank.dof_vel[g])
         self.grace[ids] = 0
+        self.at_rest[ids] = False
         if self.cfg.rest_start > 0:  # (no draw otherwise: existing runs keep their random streams)
             rest = ids[self.rng.random(len(ids)) < self.cfg.rest_start]
             self.start_at_rest(rest)
@@ -116,6 +121,7 @@ class ImitationEnv:
         self.sim.reset(ids, pos, quat, hinges)
         self.sim.reset(ids, lifted_root(pos, self.sim.site_pos[ids][:, :, 2].min(-1)), quat, hinges)
         self.grace[ids] = self.cfg.rest_grace_steps
+        self.at_rest[ids] = True
 
     def reset(self) -> np.ndarray:
         self._reset_envs(np.arange(self.n))
@@ -171,7 +177,7 @@ class ImitationEnv:
         reward = np.where(diverged, 0.0, reward)
         far = max_body_distance(sim, ref) > self.cfg.termination_distance
         # a fall ends a rest-start episode even inside its grace (else it lies there until the grace ends)
-        fell = self.sim.fallen() & (self.grace > 0)
+        fell = self.sim.fallen() & self.at_rest
         terminated = (far & (self.steps > self.grace)) | fell | diverged
         clip_end = self.frame >= self.bank.lengths[self.clip] - 1
         time_out = ((self.steps >= self.cfg.episode_steps) | clip_end) & ~terminated
@@ -188,7 +194,8 @@ class ImitationEnv:
             for i in ids:
                 c = int(self.clip[i])
                 failed = bool(terminated[i])
-                info["episodes"].append(Episode(c, int(self.steps[i]), failed, float(self.ret[i])))
+                info["episodes"].append(Episode(c, int(self.steps[i]), failed, float(self.ret[i]),
+                                                  bool(self.at_rest[i])))
                 self.fail_ema[c] = (1 - a) * self.fail_ema[c] + a * float(failed)
             self._reset_envs(ids)
         obs = self.observe()

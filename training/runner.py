@@ -101,12 +101,16 @@ class Curriculum:
 
 def rollout_columns(terms_sum: dict[str, float], horizon: int, eps: list, success: float) -> dict:
     """The log columns teacher and student share: per-step reward terms (means over the rollout),
-    their total, and the episodes that ended in it (mean length, recent success, count)."""
+    their total, and the episodes that ended in it (mean length, recent success, count; of those that
+    began at rest: count and failed share, NaN when none ended)."""
     row = {f"reward/{k}": round(v / horizon, 5) for k, v in terms_sum.items()}
     row["reward/total"] = round(sum(v / horizon for v in terms_sum.values()), 5)
     row["episode/length"] = round(float(np.mean([e.length for e in eps])), 2) if eps else float("nan")
     row["episode/success"] = round(success, 4)
     row["episode/count"] = len(eps)
+    rest = [e for e in eps if e.rest]
+    row["episode/rest_count"] = len(rest)
+    row["episode/rest_failed"] = round(float(np.mean([e.failed for e in rest])), 4) if rest else float("nan")
     return row
 
 
@@ -203,16 +207,30 @@ class RunnerBase(ABC):
             return
         new = not self.log_path.is_file()
         fields = list(row.keys())
-        if not new:  # keep the file's columns (a row never shifts under another header)
+        if not new:  # keep the file's columns (a row never shifts under another header) ...
             with open(self.log_path, newline="") as f:
                 header = next(csv.reader(f), None)
             if header:
                 fields = header
+                added = [k for k in row if k not in header]
+                if added:  # ... and a column added since extends it: earlier rows get blanks there
+                    fields = header + added
+                    self._rewrite_log_header(fields)
         with open(self.log_path, "a", newline="") as f:
             w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
             if new:
                 w.writeheader()
             w.writerow(row)
+
+    def _rewrite_log_header(self, fields: list[str]) -> None:
+        with open(self.log_path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        tmp = self.log_path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, self.log_path)
 
     def train(self) -> dict:
         """Iterate until the budget, ``max_iters`` or ``max_minutes``; SIGTERM/Ctrl-C stop cleanly

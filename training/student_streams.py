@@ -50,10 +50,6 @@ class StreamObs:
     """(root_pos (T, 3), root_quat (T, 4), hinges (T, 69)) Kin's estimate shown at each tick (NaN before its
     first), when asked: the pose the runtime resets the humanoid to (``student.runtime_reset``)."""
 
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.feature, self.root_rot_next_cam, self.ray_px, self.ray_conf))
-
 
 def stream_seed(clip_name: str, camera: int, noise_seed: int) -> list[int]:
     """Seed of the stream of ``clip_name`` (stable across library orderings)."""
