@@ -62,6 +62,7 @@ def test_early_termination_when_far_from_reference(bank):
 
 def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
     from physhmr.sim.shadow import RESET_LIFT, SITE_SOLE
+    from physhmr.sim.skeleton import HINGE_LIMITS
 
     cfg = _cfg("/tmp/unused")
     cfg.env.rest_start, cfg.env.termination_distance = 1.0, 1e-4  # any step ends an episode ...
@@ -95,6 +96,16 @@ def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
     from physhmr.training.runner import rollout_columns
     row = rollout_columns({}, 1, info["episodes"], 0.0)
     assert row["episode/rest_count"] == 4 and row["episode/rest_failed"] == 1.0
+    cfg.env.rest_noise, cfg.env.rest_root_noise = 0.1, 0.2  # Kin-like errors on the rest pose
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    g = bank.index(env.clip, env.frame)
+    err = env.sim.hinge_pos - bank.hinges[g]
+    assert 0.05 < err.std() < 0.1 and np.abs(env.sim.hinge_vel).max() == 0.0
+    assert (env.sim.hinge_pos >= HINGE_LIMITS[:, 0] - 1e-9).all() and (env.sim.hinge_pos <= HINGE_LIMITS[:, 1] + 1e-9).all()
+    d = np.linalg.norm(env.sim.root_pos[:, :2] - bank.body_pos[g, 0, :2], axis=-1)
+    assert 0.05 < d.mean() < 0.5
+    cfg.env.rest_noise = cfg.env.rest_root_noise = 0.0
     cfg.env.rest_start = 0.0  # RSI: the reference's velocities, no grace
     env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
     env.reset()

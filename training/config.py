@@ -70,6 +70,13 @@ class EnvConfig:
     """Control steps after a rest start (or a student runtime-style reset) during which the distance
     termination is off (a fall, ``ShadowSim.fallen``, or divergence still ends the episode): time to catch up
     with the moving reference."""
+    rest_noise: float = 0.0
+    """Std (rad) of Gaussian errors on the hinge angles of a rest start (clipped to the limits): the
+    runtime resets to Kin's estimate, measured 0.22 rad RMS off the shown frame's hinges (per-hinge median
+    0.10) on the harness's walks (session 5)."""
+    rest_root_noise: float = 0.0
+    """Std (m) of Gaussian horizontal errors on the root position of a rest start (Kin's root is 0.1-0.25
+    m off the reference's)."""
 
 
 @dataclass

@@ -103,8 +103,21 @@ class ImitationEnv:
         self.at_rest[ids] = False
         if self.cfg.rest_start > 0:  # (no draw otherwise: existing runs keep their random streams)
             rest = ids[self.rng.random(len(ids)) < self.cfg.rest_start]
-            self.start_at_rest(rest)
+            self.start_at_rest(rest, *self._rest_perturbation(rest))
             self.rest_starts += len(rest)
+
+    def _rest_perturbation(self, ids: np.ndarray):
+        """Root position, rotation and hinges of rest starts ``ids``: the reference's, with
+        ``env.rest_noise`` (rad, hinges, clipped to their limits) and ``env.rest_root_noise`` (m,
+        horizontal) Gaussian errors, like the pose estimate a runtime reset uses."""
+        pos, quat, hinges = self.sim.root_pos[ids], self.sim.root_quat[ids], self.sim.hinge_pos[ids]
+        if len(ids) and self.cfg.rest_noise > 0:
+            hinges = np.clip(hinges + self.rng.normal(0.0, self.cfg.rest_noise, hinges.shape),
+                             sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
+        if len(ids) and self.cfg.rest_root_noise > 0:
+            pos = pos.copy()
+            pos[:, :2] += self.rng.normal(0.0, self.cfg.rest_root_noise, (len(ids), 2))
+        return pos, quat, hinges
 
     def start_at_rest(self, ids: np.ndarray, root_pos=None, root_quat=None, hinges=None) -> None:
         """Put ``ids`` at rest, lifted clear of the floor like a fall reset, in their current pose or the
