@@ -113,6 +113,18 @@ def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
     assert not env.at_rest.any()
 
 
+def test_curriculum_success_leaves_rest_starts_out(bank, tmp_path):
+    import csv
+
+    cfg = _cfg(tmp_path, max_iters=3)
+    cfg.env.rest_start, cfg.env.termination_distance = 1.0, 1e-4  # every episode a rest start that fails
+    r = TeacherRunner(cfg, bank=bank, quiet=True)
+    r.train()
+    rows = list(csv.DictReader(open(r.log_path)))
+    assert sum(int(x["episode/rest_count"]) for x in rows) > 0 and r.recent == []
+    assert all(float(x["episode/rest_failed"]) == 1.0 for x in rows if int(x["episode/rest_count"]))
+
+
 def test_runner_checkpoint_resume_and_export(bank, tmp_path):
     r = TeacherRunner(_cfg(tmp_path, max_iters=3), bank=bank, quiet=True)
     r.train()

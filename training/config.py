@@ -57,7 +57,8 @@ class EnvConfig:
     ])
     """Content-name prefixes unlocked stage by stage (walk → gestures → run/dash → punch/kick/dance)."""
     curriculum_success: float = 0.8
-    """Advance a stage when the rolling episode success on the unlocked clips reaches this."""
+    """Advance a stage when the rolling episode success on the unlocked clips reaches this (episodes that
+    began at rest are left out: the ``episode/rest_failed`` column reports them)."""
     curriculum_min_iters: int = 50
     """... and at least this many iterations were spent on the stage."""
     init_noise: float = 0.0

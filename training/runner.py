@@ -377,7 +377,8 @@ class TeacherRunner(RunnerBase):
         self.iteration += 1
         self.steps += n_steps
         self.wall += t2 - t0
-        self.recent = (self.recent + [(e.clip, e.failed) for e in eps])[-400:]
+        # success (the curriculum's gate) on the tracking episodes: rest starts are logged on their own
+        self.recent = (self.recent + [(e.clip, e.failed) for e in eps if not e.rest])[-400:]
         success = 1.0 - float(np.mean([f for _, f in self.recent])) if self.recent else 0.0
         if self.curriculum.maybe_advance(success, cfg.env.curriculum_success, cfg.env.curriculum_min_iters):
             self.env.set_active_clips(self.curriculum.clip_ids())
