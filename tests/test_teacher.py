@@ -216,6 +216,18 @@ def test_evaluate_full_clips_and_report(bank, tmp_path):
     # a policy that pushes every joint to its residual limit fails the clip (mean error > 0.5 m)
     wild = lambda obs: np.ones((obs.shape[0], 69), np.float32)  # noqa: E731
     bad = summarize(evaluate(bank, wild, EnvConfig(action_scale=1.0), progress=False))
-    assert bad["all"]["SR"] < 1.0
-    (pos, qpos), = rollout_clips(bank, zero, cfg, np.array([0]), progress=False).values()
-    assert pos.shape == (bank.lengths[0], 24, 3) and qpos.shape == (bank.lengths[0], 76)
+    assert bad["all"]["SR"] < 1.0 and summ["all"]["fell"] == 0.0
+    bent = summarize(evaluate(bank, wild, EnvConfig(action_scale=0.2), progress=False))  # folds up: falls
+    assert bent["all"]["SR"] == 0.0 and bent["all"]["fell"] == 1.0
+    (pos, qpos, fell), = rollout_clips(bank, zero, cfg, np.array([0]), progress=False).values()
+    assert pos.shape == (bank.lengths[0], 24, 3) and qpos.shape == (bank.lengths[0], 76) and not fell.any()
+    # recovery: from 1 s in, at the reference pose at rest, lifted like a reset; the clip runs from there
+    (pos, qpos, fell), = rollout_clips(bank, zero, cfg, np.array([0]), progress=False, rest_at=1.0).values()
+    assert len(pos) == bank.lengths[0] - 30
+    g = bank.starts[0] + 30
+    np.testing.assert_allclose(qpos[0, 7:], bank.hinges[g], atol=1e-9)
+    assert qpos[0, 2] > bank.body_pos[g, 0, 2]  # lifted
+    rest = evaluate(bank, zero, cfg, progress=False, rest_at=1.0)
+    assert [r.frames for r in rest] == [30] and all(r.success for r in rest)  # (45 - 30 frames: under 1 s)
+    assert [r.frames for r in evaluate(bank, zero, cfg, progress=False, rest_at=0.5)] == [45, 30]
+    assert [r.frames for r in evaluate(bank, zero, cfg, progress=False, rest_at=0.6)] == [42]  # 45 - 18 < 30

@@ -1,7 +1,13 @@
 """Teacher evaluation: every clip run in full, no early termination, with the mean action.
 
 A clip fails if its mean body error exceeds 0.5 m on any frame (PHC).  Reported: SR, MPJPE-G
-(global, mm), MPJPE (root-relative, mm), ACC (m/s²), VEL (mm/frame), per content and overall.
+(global, mm), MPJPE (root-relative, mm), ACC (m/s²), VEL (mm/frame), the share of clips in which the
+humanoid fell (``ShadowSim.fallen`` on any frame), per content and overall.
+
+``rest_at`` (seconds, optional) evaluates the recovery a runtime reset needs instead: each clip starts
+that far in, at the reference pose at rest, lifted clear of the floor like a fall reset
+(``ImitationEnv.start_at_rest``), and runs from there to its end (clips with under a second left are
+skipped).
 """
 
 from __future__ import annotations
@@ -36,27 +42,44 @@ class ClipResult:
     max_err_mm: float
     survived_s: float
     """Time until the mean body error first exceeds 0.5 m (the whole clip when it never does)."""
+    fell: bool = False
+    """The humanoid fell (head or pelvis low, ``ShadowSim.fallen``) on some frame."""
+
+
+def rest_frame(bank: ReferenceBank, clip: int, rest_at: float | None, fps: float = 30.0) -> int:
+    """First evaluated frame of ``clip``: 0, or ``rest_at`` seconds in (at most its last frame but one)."""
+    if rest_at is None:
+        return 0
+    return int(min(round(rest_at * fps), bank.lengths[clip] - 2))
 
 
 def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray], env_cfg: EnvConfig,
-                  clip_ids: np.ndarray | None = None, batch: int = 64, progress: bool = True):
-    """Run each clip from its first frame to its last; returns {clip: (sim body_pos (T,24,3))}."""
+                  clip_ids: np.ndarray | None = None, batch: int = 64, progress: bool = True,
+                  rest_at: float | None = None):
+    """Run each clip from its first frame (or, with ``rest_at``, from that time at rest) to its last;
+    returns {clip: (sim body_pos (T', 24, 3), qpos (T', nq), fallen (T',))}, T' the frames run."""
     from tqdm import tqdm
     clip_ids = np.arange(bank.num_clips) if clip_ids is None else np.asarray(clip_ids)
     out = {}
     chunks = [clip_ids[i:i + batch] for i in range(0, len(clip_ids), batch)]
-    bar = tqdm(total=int(bank.lengths[clip_ids].sum()), unit="frame", disable=not progress, desc="eval")
+    total = sum(int(bank.lengths[c]) - rest_frame(bank, c, rest_at) for c in clip_ids)
+    bar = tqdm(total=total, unit="frame", disable=not progress, desc="eval")
     for chunk in chunks:
         cfg = EnvConfig(**{**vars(env_cfg), "num_envs": len(chunk)})
         env = ImitationEnv(bank, cfg, RewardConfig(), seed=0, clip_ids=chunk)
         env.clip[:] = chunk
-        env.frame[:] = 0
+        first = np.array([rest_frame(bank, c, rest_at) for c in chunk], np.int64)
+        env.frame[:] = first
         g = bank.index(env.clip, env.frame)
         env.sim.reset(None, bank.body_pos[g, 0], bank.body_quat[g, 0], bank.hinges[g],
                       root_linvel=bank.body_vel[g, 0], root_angvel=bank.body_angvel[g, 0], hinge_vel=bank.dof_vel[g])
-        T = int(bank.lengths[chunk].max())
+        if rest_at is not None:
+            env.start_at_rest(np.arange(len(chunk)))
+        n_run = bank.lengths[chunk] - first
+        T = int(n_run.max())
         rec = np.zeros((len(chunk), T, 24, 3))
         qrec = np.zeros((len(chunk), T, env.sim.qpos.shape[1]))
+        fell = np.zeros((len(chunk), T), bool)
         rec[:, 0] = env.sim.body_pos
         qrec[:, 0] = env.sim.qpos
         for t in range(1, T):
@@ -66,26 +89,33 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
             env.frame = np.minimum(env.frame + 1, bank.lengths[env.clip] - 1)
             rec[:, t] = env.sim.body_pos
             qrec[:, t] = env.sim.qpos
-            bar.update(int((t < bank.lengths[chunk]).sum()))
+            fell[:, t] = env.sim.fallen()
+            bar.update(int((t < n_run).sum()))
         for i, c in enumerate(chunk):
-            out[int(c)] = (rec[i, :bank.lengths[c]], qrec[i, :bank.lengths[c]])
+            out[int(c)] = (rec[i, :n_run[i]], qrec[i, :n_run[i]], fell[i, :n_run[i]])
     bar.close()
     return out
 
 
 def evaluate(bank: ReferenceBank, policy, env_cfg: EnvConfig, clip_ids=None, fps: float = 30.0,
-             progress: bool = True) -> list[ClipResult]:
-    sims = rollout_clips(bank, policy, env_cfg, clip_ids, progress=progress)
+             progress: bool = True, rest_at: float | None = None) -> list[ClipResult]:
+    if rest_at is not None:  # recovery needs time to show: clips with under a second left after rest_at are skipped
+        ids = np.arange(bank.num_clips) if clip_ids is None else np.asarray(clip_ids)
+        clip_ids = ids[bank.lengths[ids] - np.round(rest_at * fps) >= fps]
+        if not len(clip_ids):
+            raise ValueError(f"evaluate: no clip runs a second past rest_at = {rest_at} s")
+    sims = rollout_clips(bank, policy, env_cfg, clip_ids, progress=progress, rest_at=rest_at)
     results = []
-    for c, (pred, _) in sims.items():
-        s = bank.starts[c]
-        gt = bank.body_pos[s:s + bank.lengths[c]]
+    for c, (pred, _, fell) in sims.items():
+        s = bank.starts[c] + rest_frame(bank, c, rest_at)
+        gt = bank.body_pos[s:bank.starts[c] + bank.lengths[c]]
         err = metrics.per_frame_global_error(pred, gt)
         results.append(ClipResult(
             name=bank.names[c], content=bank.contents[c], frames=len(gt),
             success=bool(err.max() <= 500.0), mpjpe_g=float(err.mean()), mpjpe=metrics.mpjpe(pred, gt),
             acc=metrics.accel_error(pred, gt, fps), vel=metrics.vel_error(pred, gt), max_err_mm=float(err.max()),
-            survived_s=float((np.argmax(err > 500.0) if (err > 500.0).any() else len(err)) / fps)))
+            survived_s=float((np.argmax(err > 500.0) if (err > 500.0).any() else len(err)) / fps),
+            fell=bool(fell.any())))
     return results
 
 
@@ -98,6 +128,7 @@ def summarize(results: list[ClipResult]) -> dict:
                 "ACC": float(np.mean([r.acc for r in ok])) if ok else float("nan"),
                 "VEL": float(np.mean([r.vel for r in ok])) if ok else float("nan"),
                 "survived_s": float(np.mean([r.survived_s for r in rs])) if rs else float("nan"),
+                "fell": float(np.mean([r.fell for r in rs])) if rs else float("nan"),
                 "clip_s": float(np.mean([r.frames / 30.0 for r in rs])) if rs else float("nan")}
     by = defaultdict(list)
     for r in results:
@@ -115,12 +146,13 @@ def write_report(results: list[ClipResult], out_dir: str | Path, title: str) -> 
         for r in results:
             w.writerow(vars(r))
     (out / "summary.json").write_text(json.dumps(summ, indent=2))
-    lines = [f"### {title}", "", "| content | clips | SR | MPJPE-G (mm) | MPJPE (mm) | ACC (m/s²) | VEL (mm/frame) | survived (s) of clip (s) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [f"### {title}", "", "| content | clips | SR | MPJPE-G (mm) | MPJPE (mm) | ACC (m/s²) | VEL (mm/frame) | survived (s) of clip (s) | fell |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     rows = list(summ["by_content"].items()) + [("**all**", summ["all"])]
     for k, v in rows:
         lines.append(f"| {k} | {v['clips']} | {100 * v['SR']:.1f} % | {v['MPJPE-G']:.1f} | {v['MPJPE']:.1f} | "
-                     f"{v['ACC']:.2f} | {v['VEL']:.2f} | {v['survived_s']:.2f} of {v['clip_s']:.1f} |")
+                     f"{v['ACC']:.2f} | {v['VEL']:.2f} | {v['survived_s']:.2f} of {v['clip_s']:.1f} | "
+                     f"{100 * v['fell']:.1f} % |")
     (out / "table.md").write_text("\n".join(lines) + "\n")
     return summ
 
