@@ -96,6 +96,14 @@ def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
     from physhmr.training.runner import rollout_columns
     row = rollout_columns({}, 1, info["episodes"], 0.0)
     assert row["episode/rest_count"] == 4 and row["episode/rest_failed"] == 1.0
+    cfg.env.rest_velocity = 1.0  # a random share of the reference's velocities
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    g = bank.index(env.clip, env.frame)
+    ratio = (env.sim.hinge_vel * bank.dof_vel[g]).sum(-1) / (bank.dof_vel[g] ** 2).sum(-1)
+    assert (ratio > 0).all() and (ratio < 1).all() and ratio.std() > 0.05 and env.at_rest.all()
+    np.testing.assert_allclose(env.sim.hinge_vel, ratio[:, None] * bank.dof_vel[g], atol=1e-9)
+    cfg.env.rest_velocity = 0.0
     cfg.env.rest_noise, cfg.env.rest_root_noise = 0.1, 0.2  # Kin-like errors on the rest pose
     env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
     env.reset()

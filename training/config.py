@@ -71,6 +71,10 @@ class EnvConfig:
     """Control steps after a rest start (or a student runtime-style reset) during which the distance
     termination is off (a fall, ``ShadowSim.fallen``, or divergence still ends the episode): time to catch up
     with the moving reference."""
+    rest_velocity: float = 0.0
+    """Rest starts keep a uniform random share u in [0, this] of the reference's velocities (0: fully at
+    rest): a curriculum from reference-state initialisation (u = 1) to the runtime's reset at rest (u = 0),
+    where session 5's teacher fell in 93 % of the train walks (``physhmr eval teacher --rest-at 1``)."""
     rest_noise: float = 0.0
     """Std (rad) of Gaussian errors on the hinge angles of a rest start (clipped to the limits): the
     runtime resets to Kin's estimate, measured 0.22 rad RMS off the shown frame's hinges (per-hinge median

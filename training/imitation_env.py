@@ -103,7 +103,14 @@ class ImitationEnv:
         self.at_rest[ids] = False
         if self.cfg.rest_start > 0:  # (no draw otherwise: existing runs keep their random streams)
             rest = ids[self.rng.random(len(ids)) < self.cfg.rest_start]
-            self.start_at_rest(rest, *self._rest_perturbation(rest))
+            vel = {}
+            if self.cfg.rest_velocity > 0 and len(rest):  # a share u of the reference's velocities
+                u = self.rng.random(len(rest)) * self.cfg.rest_velocity
+                g = self.bank.index(self.clip[rest], self.frame[rest])
+                vel = {"root_linvel": u[:, None] * self.bank.body_vel[g, 0],
+                       "root_angvel": u[:, None] * self.bank.body_angvel[g, 0],
+                       "hinge_vel": u[:, None] * self.bank.dof_vel[g]}
+            self.start_at_rest(rest, *self._rest_perturbation(rest), **vel)
             self.rest_starts += len(rest)
 
     def _rest_perturbation(self, ids: np.ndarray):
@@ -119,9 +126,10 @@ class ImitationEnv:
             pos[:, :2] += self.rng.normal(0.0, self.cfg.rest_root_noise, (len(ids), 2))
         return pos, quat, hinges
 
-    def start_at_rest(self, ids: np.ndarray, root_pos=None, root_quat=None, hinges=None) -> None:
-        """Put ``ids`` at rest, lifted clear of the floor like a fall reset, in their current pose or the
-        one given (the student's runtime-style resets); the distance termination waits
+    def start_at_rest(self, ids: np.ndarray, root_pos=None, root_quat=None, hinges=None, **velocities) -> None:
+        """Put ``ids`` at rest (or at the ``velocities`` given: ``root_linvel``, ``root_angvel``,
+        ``hinge_vel`` as for ``VecShadowSim.reset``), lifted clear of the floor like a fall reset, in their
+        current pose or the one given (the student's runtime-style resets); the distance termination waits
         ``env.rest_grace_steps``."""
         from physhmr.sim.shadow import lifted_root
 
@@ -132,7 +140,7 @@ class ImitationEnv:
         quat = self.sim.root_quat[ids] if root_quat is None else np.asarray(root_quat, np.float64)
         hinges = self.sim.hinge_pos[ids] if hinges is None else np.asarray(hinges, np.float64)
         self.sim.reset(ids, pos, quat, hinges)
-        self.sim.reset(ids, lifted_root(pos, self.sim.site_pos[ids][:, :, 2].min(-1)), quat, hinges)
+        self.sim.reset(ids, lifted_root(pos, self.sim.site_pos[ids][:, :, 2].min(-1)), quat, hinges, **velocities)
         self.grace[ids] = self.cfg.rest_grace_steps
         self.at_rest[ids] = True
 
