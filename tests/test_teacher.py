@@ -96,6 +96,13 @@ def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
     from physhmr.training.runner import rollout_columns
     row = rollout_columns({}, 1, info["episodes"], 0.0)
     assert row["episode/rest_count"] == 4 and row["episode/rest_failed"] == 1.0
+    cfg.env.rest_termination_distance = 1e3  # rest starts may trail by more after the grace
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    for k in range(6):
+        _, _, done, info = env.step(np.zeros((8, 69)))
+        assert not info["terminated"].any()
+    cfg.env.rest_termination_distance = 0.0
     cfg.env.rest_velocity = 1.0  # a random share of the reference's velocities
     env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
     env.reset()

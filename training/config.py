@@ -71,6 +71,11 @@ class EnvConfig:
     """Control steps after a rest start (or a student runtime-style reset) during which the distance
     termination is off (a fall, ``ShadowSim.fallen``, or divergence still ends the episode): time to catch up
     with the moving reference."""
+    rest_termination_distance: float = 0.0
+    """Early termination distance (m) of rest-start episodes after their grace (0: ``termination_distance``).
+    From rest the humanoid trails a walking reference by ~0.7 m after 0.5 s; at 0.25 m after the grace, an
+    episode that walks along ends when one that stands still does (measured: session 5's teacher learned
+    to stand), so there is no return for setting off."""
     rest_velocity: float = 0.0
     """Rest starts keep a uniform random share u in [0, this] of the reference's velocities (0: fully at
     rest): a curriculum from reference-state initialisation (u = 1) to the runtime's reset at rest (u = 0),

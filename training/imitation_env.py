@@ -196,7 +196,10 @@ class ImitationEnv:
         terms = self.reward_terms(sim, ref)
         reward = sum(terms.values())
         reward = np.where(diverged, 0.0, reward)
-        far = max_body_distance(sim, ref) > self.cfg.termination_distance
+        limit = self.cfg.termination_distance
+        if self.cfg.rest_termination_distance > 0:  # rest starts may trail the reference by more
+            limit = np.where(self.at_rest, self.cfg.rest_termination_distance, limit)
+        far = max_body_distance(sim, ref) > limit
         # a fall ends a rest-start episode even inside its grace (else it lies there until the grace ends)
         fell = self.sim.fallen() & self.at_rest
         terminated = (far & (self.steps > self.grace)) | fell | diverged
