@@ -242,6 +242,18 @@ def test_evaluate_full_clips_and_report(bank, tmp_path):
     g = bank.starts[0] + 30
     np.testing.assert_allclose(qpos[0, 7:], bank.hinges[g], atol=1e-9)
     assert qpos[0, 2] > bank.body_pos[g, 0, 2]  # lifted
+    first = {}
+
+    def seen(u):  # the policy's first observation from the rest start keeping u of the reference velocities
+        def pol(obs):
+            first.setdefault(u, obs.copy())
+            return zero(obs)
+        (_, q, _), = rollout_clips(bank, pol, cfg, np.array([0]), progress=False, rest_at=1.0, rest_velocity=u).values()
+        return q
+
+    np.testing.assert_allclose(seen(1.0)[0], seen(0.0)[0])  # the same start pose ...
+    np.testing.assert_allclose(seen(0.0)[0], qpos[0])
+    assert np.abs(first[1.0] - first[0.0]).max() > 1e-3  # ... moving (the self obs carries its velocities)
     rest = evaluate(bank, zero, cfg, progress=False, rest_at=1.0)
     assert [r.frames for r in rest] == [30] and all(r.success for r in rest)  # (45 - 30 frames: under 1 s)
     assert [r.frames for r in evaluate(bank, zero, cfg, progress=False, rest_at=0.5)] == [45, 30]

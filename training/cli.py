@@ -90,7 +90,9 @@ def _eval_teacher(args) -> int:
     def policy(obs):
         return sess.run(None, {"obs": obs.astype(np.float32)})[0]
 
-    results = evaluate(bank, policy, env_cfg, rest_at=args.rest_at)
+    if args.rest_velocity and args.rest_at is None:
+        raise SystemExit("--rest-velocity needs --rest-at")
+    results = evaluate(bank, policy, env_cfg, rest_at=args.rest_at, rest_velocity=args.rest_velocity)
     out = Path(args.out)
     if args.render:
         import os
@@ -100,12 +102,14 @@ def _eval_teacher(args) -> int:
             raise SystemExit(f"--render {args.render!r}: not among the evaluated clips")
         c = bank.names.index(args.render)
         (_, qpos, _), = rollout_clips(bank, policy, env_cfg, np.array([c]), progress=False,
-                                      rest_at=args.rest_at).values()
+                                      rest_at=args.rest_at, rest_velocity=args.rest_velocity).values()
         clip = clips[c]
         ref_q = np.concatenate([clip.root_pos, clip.root_quat, clip.hinges], axis=1)[-len(qpos):]
         path = render_side_by_side(qpos, ref_q, out / f"{args.render}.mp4")
         print(f"rendered {path}")
     start = f", from rest {args.rest_at:g} s in" if args.rest_at is not None else ""
+    if args.rest_velocity:
+        start += f" with {args.rest_velocity:g} of the reference velocities"
     summ = write_report(results, out, f"Teacher on the {args.split} split ({len(results)} clips{start})")
     print((out / "table.md").read_text())
     print(json.dumps(summ["all"], indent=2))
@@ -187,6 +191,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--render", default=None, metavar="CLIP", help="also render this clip beside its reference (mp4)")
     v.add_argument("--rest-at", type=float, default=None, metavar="SECONDS",
                    help="recovery: start each clip this far in, at the reference pose at rest (a runtime reset)")
+    v.add_argument("--rest-velocity", type=float, default=0.0, metavar="U",
+                   help="with --rest-at: keep this share of the reference velocities (0 = at rest)")
     v.set_defaults(func=_eval_teacher)
 
     p = sub.add_parser("plot", help="training curve PNG from a log.csv")

@@ -7,7 +7,8 @@ humanoid fell (``ShadowSim.fallen`` on any frame), per content and overall.
 ``rest_at`` (seconds, optional) evaluates the recovery a runtime reset needs instead: each clip starts
 that far in, at the reference pose at rest, lifted clear of the floor like a fall reset
 (``ImitationEnv.start_at_rest``), and runs from there to its end (clips with under a second left are
-skipped).
+skipped); ``rest_velocity`` u keeps u times the reference's velocities there (``env.rest_velocity``'s
+curriculum: 1 is reference-state initialisation from that frame, lifted).
 """
 
 from __future__ import annotations
@@ -55,8 +56,9 @@ def rest_frame(bank: ReferenceBank, clip: int, rest_at: float | None, fps: float
 
 def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray], env_cfg: EnvConfig,
                   clip_ids: np.ndarray | None = None, batch: int = 64, progress: bool = True,
-                  rest_at: float | None = None):
-    """Run each clip from its first frame (or, with ``rest_at``, from that time at rest) to its last;
+                  rest_at: float | None = None, rest_velocity: float = 0.0):
+    """Run each clip from its first frame (or, with ``rest_at``, from that time at rest, or keeping the
+    share ``rest_velocity`` of the reference's velocities) to its last;
     returns {clip: (sim body_pos (T', 24, 3), qpos (T', nq), fallen (T',))}, T' the frames run."""
     from tqdm import tqdm
     clip_ids = np.arange(bank.num_clips) if clip_ids is None else np.asarray(clip_ids)
@@ -74,7 +76,9 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
         env.sim.reset(None, bank.body_pos[g, 0], bank.body_quat[g, 0], bank.hinges[g],
                       root_linvel=bank.body_vel[g, 0], root_angvel=bank.body_angvel[g, 0], hinge_vel=bank.dof_vel[g])
         if rest_at is not None:
-            env.start_at_rest(np.arange(len(chunk)))
+            u = float(rest_velocity)
+            env.start_at_rest(np.arange(len(chunk)), root_linvel=u * bank.body_vel[g, 0],
+                              root_angvel=u * bank.body_angvel[g, 0], hinge_vel=u * bank.dof_vel[g])
         n_run = bank.lengths[chunk] - first
         T = int(n_run.max())
         rec = np.zeros((len(chunk), T, 24, 3))
@@ -98,13 +102,14 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
 
 
 def evaluate(bank: ReferenceBank, policy, env_cfg: EnvConfig, clip_ids=None, fps: float = 30.0,
-             progress: bool = True, rest_at: float | None = None) -> list[ClipResult]:
+             progress: bool = True, rest_at: float | None = None, rest_velocity: float = 0.0) -> list[ClipResult]:
     if rest_at is not None:  # recovery needs time to show: clips with under a second left after rest_at are skipped
         ids = np.arange(bank.num_clips) if clip_ids is None else np.asarray(clip_ids)
         clip_ids = ids[bank.lengths[ids] - np.round(rest_at * fps) >= fps]
         if not len(clip_ids):
             raise ValueError(f"evaluate: no clip runs a second past rest_at = {rest_at} s")
-    sims = rollout_clips(bank, policy, env_cfg, clip_ids, progress=progress, rest_at=rest_at)
+    sims = rollout_clips(bank, policy, env_cfg, clip_ids, progress=progress, rest_at=rest_at,
+                         rest_velocity=rest_velocity)
     results = []
     for c, (pred, _, fell) in sims.items():
         s = bank.starts[c] + rest_frame(bank, c, rest_at)
