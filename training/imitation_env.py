@@ -59,7 +59,8 @@ class ImitationEnv:
         self.at_rest = np.zeros(self.n, bool)
         """Per env: the current episode began at rest (:meth:`start_at_rest`)."""
         self.rest_starts = 0
-        """Episodes started at the reference pose at rest (``env.rest_start``) so far."""
+        """Episodes started at the reference pose at rest (``env.rest_start``; with ``env.rest_velocity``
+        keeping part of the reference's velocities) so far."""
         self.fail_ema = np.full(bank.num_clips, 0.5)
         self.set_active_clips(np.arange(bank.num_clips) if clip_ids is None else clip_ids)
         self.scale = cfg.action_scale * sk.ACTION_SCALE
