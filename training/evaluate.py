@@ -26,7 +26,7 @@ from physhmr.sim import metrics
 from physhmr.sim.observations import BodyState, teacher_obs
 
 from .config import EnvConfig, RewardConfig
-from .imitation_env import ImitationEnv
+from .imitation_env import ImitationEnv, reference_velocities
 from .reference import ReferenceBank
 
 
@@ -76,9 +76,7 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
         env.sim.reset(None, bank.body_pos[g, 0], bank.body_quat[g, 0], bank.hinges[g],
                       root_linvel=bank.body_vel[g, 0], root_angvel=bank.body_angvel[g, 0], hinge_vel=bank.dof_vel[g])
         if rest_at is not None:
-            u = float(rest_velocity)
-            env.start_at_rest(np.arange(len(chunk)), root_linvel=u * bank.body_vel[g, 0],
-                              root_angvel=u * bank.body_angvel[g, 0], hinge_vel=u * bank.dof_vel[g])
+            env.start_at_rest(np.arange(len(chunk)), **reference_velocities(bank, g, rest_velocity))
         n_run = bank.lengths[chunk] - first
         T = int(n_run.max())
         rec = np.zeros((len(chunk), T, 24, 3))
@@ -105,7 +103,7 @@ def evaluate(bank: ReferenceBank, policy, env_cfg: EnvConfig, clip_ids=None, fps
              progress: bool = True, rest_at: float | None = None, rest_velocity: float = 0.0) -> list[ClipResult]:
     if rest_at is not None:  # recovery needs time to show: clips with under a second left after rest_at are skipped
         ids = np.arange(bank.num_clips) if clip_ids is None else np.asarray(clip_ids)
-        clip_ids = ids[bank.lengths[ids] - np.round(rest_at * fps) >= fps]
+        clip_ids = ids[bank.lengths[ids] - np.array([rest_frame(bank, c, rest_at, fps) for c in ids]) >= fps]
         if not len(clip_ids):
             raise ValueError(f"evaluate: no clip runs a second past rest_at = {rest_at} s")
     sims = rollout_clips(bank, policy, env_cfg, clip_ids, progress=progress, rest_at=rest_at,

@@ -41,6 +41,14 @@ class Episode:
     """It began at rest (``env.rest_start``, or the student's runtime-style reset)."""
 
 
+def reference_velocities(bank: ReferenceBank, g: np.ndarray, share) -> dict[str, np.ndarray]:
+    """``share`` (scalar or per row) of the reference's velocities at bank rows ``g``, as the velocity
+    keywords of ``VecShadowSim.reset`` / :meth:`ImitationEnv.start_at_rest`."""
+    u = np.broadcast_to(np.asarray(share, np.float64), (len(g),))[:, None]
+    return {"root_linvel": u * bank.body_vel[g, 0], "root_angvel": u * bank.body_angvel[g, 0],
+            "hinge_vel": u * bank.dof_vel[g]}
+
+
 class ImitationEnv:
     def __init__(self, bank: ReferenceBank, cfg: EnvConfig, reward: RewardConfig, seed: int = 0,
                  clip_ids: np.ndarray | None = None):
@@ -103,14 +111,11 @@ class ImitationEnv:
         self.grace[ids] = 0
         self.at_rest[ids] = False
         if self.cfg.rest_start > 0:  # (no draw otherwise: existing runs keep their random streams)
-            rest = ids[self.rng.random(len(ids)) < self.cfg.rest_start]
+            mask = self.rng.random(len(ids)) < self.cfg.rest_start
+            rest = ids[mask]
             vel = {}
             if self.cfg.rest_velocity > 0 and len(rest):  # a share u of the reference's velocities
-                u = self.rng.random(len(rest)) * self.cfg.rest_velocity
-                g = self.bank.index(self.clip[rest], self.frame[rest])
-                vel = {"root_linvel": u[:, None] * self.bank.body_vel[g, 0],
-                       "root_angvel": u[:, None] * self.bank.body_angvel[g, 0],
-                       "hinge_vel": u[:, None] * self.bank.dof_vel[g]}
+                vel = reference_velocities(self.bank, g[mask], self.rng.random(len(rest)) * self.cfg.rest_velocity)
             self.start_at_rest(rest, *self._rest_perturbation(rest), **vel)
             self.rest_starts += len(rest)
 
