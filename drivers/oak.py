@@ -197,7 +197,10 @@ class OakSource(Source):
                 self.orientation = ImuOrientation(self._imu_to_cam(calibration))
         if calibration is not None:
             self.K = self._intrinsics(calibration, resize_mode)
-        self._q = out.createOutputQueue(maxSize=4, blocking=False)
+        # live: a short non-blocking queue keeps the newest frames (a slow consumer drops old ones, and the
+        # sequence numbers say so); a replay blocks instead, so every frame of the recording is delivered
+        self._q = out.createOutputQueue(maxSize=4, blocking=replay is not None)
+        self._seq0: int | None = None
         self.pipeline.start()
 
     def _imu_to_cam(self, calibration) -> np.ndarray | None:
@@ -234,14 +237,16 @@ class OakSource(Source):
         if image.ndim != 3 or image.shape[2] != 3:
             raise SourceError(f"OAK frame {self.index}: shape {image.shape}, expected (H, W, 3) BGR")
         t_dev = msg.getTimestampDevice().total_seconds()
+        seq = int(msg.getSequenceNum())
         if self.t0_device is None:
             self.t0_device = t_dev
+            self._seq0 = seq
         frame = Frame(image=np.ascontiguousarray(image, dtype=np.uint8),
                       timestamp=t_dev - self.t0_device,
                       index=self.index,
                       K=None if self.K is None else self.K.copy(),
                       imu_rotation=None if self.orientation is None else self.orientation.camera_rotation(),
-                      source_index=self.index)
+                      source_index=seq - self._seq0)
         self.index += 1
         return frame
 

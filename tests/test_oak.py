@@ -72,6 +72,7 @@ def test_replay_pipeline_frames(tmp_path):
     assert {f.name for f in dataclasses.fields(Frame)} >= {"image", "timestamp", "index", "K", "imu_rotation"}
     assert f0.image.shape == (240, 320, 3) and f0.image.dtype == np.uint8
     assert [f.index for f in frames] == list(range(24))
+    assert [f.source_index for f in frames] == list(range(24))  # a replay blocks: no frame dropped
     # colour order is BGR: the red ramp sits in channel 2
     reds = [float(f.image[..., 2].mean()) for f in frames]
     assert reds[0] < reds[-1] and float(frames[-1].image[..., 0].mean()) < 10
