@@ -140,6 +140,22 @@ def test_curriculum_success_leaves_rest_starts_out(bank, tmp_path):
     assert all(float(x["episode/rest_failed"]) == 1.0 for x in rows if int(x["episode/rest_count"]))
 
 
+def test_update_threads_only_during_the_update(bank, tmp_path):
+    cfg = _cfg(tmp_path, max_iters=2)
+    cfg.ppo.torch_threads, cfg.ppo.update_threads = 1, 2
+    r = TeacherRunner(cfg, bank=bank, quiet=True)
+    seen = []
+    update = r.ppo.update
+
+    def recording_update(*args, **kwargs):  # the real update, with the thread count it ran under noted
+        seen.append(torch.get_num_threads())
+        return update(*args, **kwargs)
+
+    r.ppo.update = recording_update
+    r.train()
+    assert seen == [2, 2] and torch.get_num_threads() == 1
+
+
 def test_runner_checkpoint_resume_and_export(bank, tmp_path):
     r = TeacherRunner(_cfg(tmp_path, max_iters=3), bank=bank, quiet=True)
     r.train()

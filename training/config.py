@@ -116,7 +116,11 @@ class PPOConfig:
     obs_clip: float = 5.0
     """Normalised observations are clipped to ±obs_clip."""
     torch_threads: int = 1
-    """Threads for torch; 1 because 2 OpenMP threads collapse when the other core is busy (measured 4× slower)."""
+    """Threads for torch while the envs step; 1 because 2 OpenMP threads collapse when the other core is busy
+    (measured 4× slower)."""
+    update_threads: int = 0
+    """Threads for torch during the gradient update, when the envs' threads are idle (0: ``torch_threads``).
+    2 on two cores: a [512, 256] actor + critic minibatch of 1536 takes 63-74 ms instead of 113-124."""
     critic_warmup_iters: int = 10
     """Iterations at the start that update only the critic (the policy stays frozen)."""
 

@@ -13,6 +13,7 @@ steps/s, timings, memory).
 from __future__ import annotations
 
 import argparse
+import contextlib
 from abc import ABC, abstractmethod
 import csv
 import os
@@ -143,6 +144,21 @@ class RunnerBase(ABC):
         self.iteration = 0
         self.steps = 0
         self.wall = 0.0
+
+    @contextlib.contextmanager
+    def _update_threads(self):
+        """torch's thread count raised to ``ppo.update_threads`` for a gradient update (the envs' native
+        threads are idle then), restored after."""
+        ppo = self.cfg.ppo
+        n = ppo.update_threads or ppo.torch_threads
+        if n == ppo.torch_threads:
+            yield
+            return
+        torch.set_num_threads(n)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(ppo.torch_threads)
 
     def _resume(self, resume: bool) -> None:
         """With ``resume``: load ``<out>/checkpoint.pt``, or first copy ``run.seed_checkpoint`` (and the
@@ -370,7 +386,8 @@ class TeacherRunner(RunnerBase):
         self.ppo.compute_returns(self.obs)
         t1 = time.perf_counter()
         rollout_obs = self.ppo.storage.obs.reshape(-1, self.obs_dim).clone()
-        logs = self.ppo.update(self.gen, policy_frozen=self.iteration < cfg.ppo.critic_warmup_iters)
+        with self._update_threads():
+            logs = self.ppo.update(self.gen, policy_frozen=self.iteration < cfg.ppo.critic_warmup_iters)
         self.model.obs_norm.update(rollout_obs)
         t2 = time.perf_counter()
         n_steps = cfg.ppo.horizon * cfg.env.num_envs * self.world

@@ -253,8 +253,9 @@ class StudentRunner(RunnerBase):
             dl = distill_loss(mean, targets[idx])
             return coef * dl, {"distill/loss": dl.detach()}
 
-        logs = self.ppo.update(self.gen, policy_frozen=phase == "warmup", surrogate=phase == "ppo",
-                               aux_loss=aux if cfg.student.distill else None)
+        with self._update_threads():
+            logs = self.ppo.update(self.gen, policy_frozen=phase == "warmup", surrogate=phase == "ppo",
+                                   aux_loss=aux if cfg.student.distill else None)
         if cfg.student.distill:
             logs.setdefault("distill/loss", float("nan"))  # (warm-up: the policy is frozen)
         if np.isfinite(logs.get("distill/loss", float("nan"))):
