@@ -120,7 +120,8 @@ class PPOConfig:
     (measured 4× slower)."""
     update_threads: int = 0
     """Threads for torch during the gradient update, when the envs' threads are idle (0: ``torch_threads``).
-    2 on two cores: a [512, 256] actor + critic minibatch of 1536 takes 63-74 ms instead of 113-124."""
+    2 on two cores: a [512, 256] actor + critic minibatch of 1536 takes 63-74 ms instead of 113-124 — but only
+    with the cores to itself: beside another busy process the update took 12.7 s instead of 1.4 (keep 1 then)."""
     critic_warmup_iters: int = 10
     """Iterations at the start that update only the critic (the policy stays frozen)."""
 
