@@ -49,6 +49,43 @@ def test_env_shapes_rsi_and_zero_residual_tracks(bank):
     assert fails == 0  # the PD feed-forward base alone tracks a standing wave
 
 
+def test_reference_noise_is_seen_not_rewarded(bank):
+    from physhmr.training.rewards import imitation_terms
+
+    import dataclasses
+
+    cfg = _cfg("/tmp/unused")
+    clean = ImitationEnv(bank, cfg.env, cfg.reward, seed=3)
+    env_cfg = dataclasses.replace(cfg.env, ref_noise_share=1.0, ref_noise_root=0.2, ref_noise_body=0.02,
+                                  ref_noise_hinge=0.1)
+    noisy = ImitationEnv(bank, env_cfg, cfg.reward, seed=3)
+    o_clean, o_noisy = clean.reset(), noisy.reset()
+    # the same clips and frames (the noise has its own random stream), the same simulated state
+    np.testing.assert_array_equal(clean.clip, noisy.clip)
+    np.testing.assert_array_equal(clean.frame, noisy.frame)
+    n_self = obs_spec.TEACHER.size - 576
+    np.testing.assert_allclose(o_clean[:, :n_self], o_noisy[:, :n_self])
+    assert np.abs(o_clean[:, n_self:] - o_noisy[:, n_self:]).max() > 1e-3  # the task obs sees the errors
+    # observed reference = clean + the episode's horizontal offset + per-body jitter of the given size
+    g = noisy.next_ref_index()
+    d = noisy.observed_reference(g).body_pos - noisy.bank.state(g).body_pos
+    off = d.mean(axis=1)
+    np.testing.assert_allclose(off[:, :2], noisy.ref_offset[:, :2], atol=0.02)
+    assert np.all(np.abs(noisy.ref_offset[:, 2]) == 0) and 0.05 < np.abs(noisy.ref_offset[:, :2]).mean() < 0.4
+    assert 0.015 < (d - off[:, None]).std() < 0.025
+    d2 = noisy.observed_reference(g).body_pos - noisy.bank.state(g).body_pos
+    np.testing.assert_allclose(d2.mean(axis=1)[:, :2], off[:, :2], atol=0.02)  # the offset holds, the jitter is new
+    assert not np.allclose(d, d2)
+    # the residual base sees hinge errors of the given size
+    assert 0.08 < (noisy.base_targets() - clean.base_targets()).std() < 0.12
+    # the reward and termination use the clean reference
+    _, _, _, info = noisy.step(np.zeros((8, 69)))
+    g = noisy.bank.index(noisy.clip, noisy.frame)
+    expect = imitation_terms(noisy.sim_state(), noisy.bank.state(g), noisy.sim.power(), noisy.reward_cfg)
+    for k, v in info["terms"].items():
+        np.testing.assert_allclose(v, expect[k])
+
+
 def test_early_termination_when_far_from_reference(bank):
     cfg = _cfg("/tmp/unused")
     env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)

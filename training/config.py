@@ -87,6 +87,18 @@ class EnvConfig:
     rest_root_noise: float = 0.0
     """Std (m) of Gaussian horizontal errors on the root position of a rest start (Kin's root is 0.1-0.25
     m off the reference's)."""
+    ref_noise_share: float = 0.0
+    """Share of episodes whose reference the policy sees through Kin-like errors (the reward and the
+    termination keep the clean reference): what Track's teacher meets in the runtime, where it falls 37
+    times on the harness's 16 walks even when started from the reference state (session 6)."""
+    ref_noise_root: float = 0.15
+    """... std (m) of a horizontal offset of the whole observed reference, drawn once per episode (Kin's
+    root is 0.1-0.25 m off)."""
+    ref_noise_body: float = 0.02
+    """... std (m) of per-tick, per-body jitter on the observed reference body positions."""
+    ref_noise_hinge: float = 0.1
+    """... std (rad) of per-tick errors on the reference hinges under the residual (the runtime's base is
+    Kin's hinges: 0.22 rad RMS off, per-hinge median 0.10)."""
 
 
 @dataclass

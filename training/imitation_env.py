@@ -69,6 +69,12 @@ class ImitationEnv:
         self.rest_starts = 0
         """Episodes started at the reference pose at rest (``env.rest_start``; with ``env.rest_velocity``
         keeping part of the reference's velocities) so far."""
+        self.ref_noisy = np.zeros(self.n, bool)
+        """Per env: this episode sees its reference through Kin-like errors (``env.ref_noise_share``)."""
+        self.ref_offset = np.zeros((self.n, 3))
+        """Per env: the episode's horizontal offset of the observed reference (m)."""
+        self.noise_rng = np.random.default_rng([seed, 0x6E6F6973])
+        """Reference noise draws (its own stream: the clip sampling is the same with or without it)."""
         self.fail_ema = np.full(bank.num_clips, 0.5)
         self.set_active_clips(np.arange(bank.num_clips) if clip_ids is None else clip_ids)
         self.scale = cfg.action_scale * sk.ACTION_SCALE
@@ -110,6 +116,10 @@ class ImitationEnv:
                        hinge_vel=self.bank.dof_vel[g])
         self.grace[ids] = 0
         self.at_rest[ids] = False
+        if self.cfg.ref_noise_share > 0:
+            self.ref_noisy[ids] = self.noise_rng.random(len(ids)) < self.cfg.ref_noise_share
+            self.ref_offset[ids] = 0.0
+            self.ref_offset[ids, :2] = self.noise_rng.normal(0.0, self.cfg.ref_noise_root, (len(ids), 2))
         if self.cfg.rest_start > 0:  # (no draw otherwise: existing runs keep their random streams)
             mask = self.rng.random(len(ids)) < self.cfg.rest_start
             rest = ids[mask]
@@ -160,12 +170,28 @@ class ImitationEnv:
     def next_ref_index(self) -> np.ndarray:
         return self.bank.index(self.clip, self.frame + 1)
 
+    def observed_reference(self, g: np.ndarray) -> BodyState:
+        """The reference state at bank rows ``g`` as the policy sees it: clean, or for the episodes drawn by
+        ``env.ref_noise_share`` shifted by their offset and jittered per body (velocities stay clean)."""
+        ref = self.bank.state(g)
+        if not self.ref_noisy.any():
+            return ref
+        m = self.ref_noisy
+        pos = ref.body_pos.copy()
+        jitter = self.noise_rng.normal(0.0, self.cfg.ref_noise_body, (int(m.sum()),) + pos.shape[1:])
+        pos[m] += self.ref_offset[m][:, None, :] + jitter
+        return BodyState(pos, ref.body_quat, ref.body_vel, ref.body_angvel)
+
     def observe(self) -> np.ndarray:
-        return teacher_obs(self.sim_state(), self.bank.state(self.next_ref_index()))
+        return teacher_obs(self.sim_state(), self.observed_reference(self.next_ref_index()))
 
     def base_targets(self) -> np.ndarray:
         g = self.next_ref_index()
         base = self.bank.hinges[g]
+        if self.ref_noisy.any():  # the runtime's base is Kin's hinges
+            base = base.copy()
+            m = self.ref_noisy
+            base[m] += self.noise_rng.normal(0.0, self.cfg.ref_noise_hinge, (int(m.sum()), base.shape[1]))
         if self.cfg.residual_base == "pd_ff":
             base = base + _FF * self.bank.dof_vel[g]
         elif self.cfg.residual_base != "ref":

@@ -336,7 +336,8 @@ class TeacherRunner(RunnerBase):
             "iteration": self.iteration, "steps": self.steps, "wall": self.wall,
             "stage": self.curriculum.stage, "iters_in_stage": self.curriculum.iters_in_stage,
             "fail_ema": self.env.fail_ema.copy(), "clip_names": list(self.bank.names),
-            "rng": {"numpy_env": self.env.rng.bit_generator.state, "torch": torch.get_rng_state(),
+            "rng": {"numpy_env": self.env.rng.bit_generator.state, "numpy_noise": self.env.noise_rng.bit_generator.state,
+                    "torch": torch.get_rng_state(),
                     "gen": self.gen.get_state(), "python": random.getstate(), "np_global": np.random.get_state()},
             "config": self.cfg.to_dict(), "obs_spec_version": obs_spec.OBS_SPEC_VERSION,
         }
@@ -358,6 +359,8 @@ class TeacherRunner(RunnerBase):
         rng = ck["rng"]
         if self.rank == 0:
             self.env.rng.bit_generator.state = rng["numpy_env"]
+            if "numpy_noise" in rng:  # (checkpoints before session 6 have no reference-noise stream)
+                self.env.noise_rng.bit_generator.state = rng["numpy_noise"]
         torch.set_rng_state(rng["torch"])
         self.gen.set_state(rng["gen"])
         random.setstate(rng["python"])
