@@ -150,11 +150,7 @@ class RunnerBase(ABC):
         """torch's thread count raised to ``ppo.update_threads`` for a gradient update (the envs' native
         threads are idle then), restored after."""
         ppo = self.cfg.ppo
-        n = ppo.update_threads or ppo.torch_threads
-        if n == ppo.torch_threads:
-            yield
-            return
-        torch.set_num_threads(n)
+        torch.set_num_threads(ppo.update_threads or ppo.torch_threads)
         try:
             yield
         finally:
