@@ -219,6 +219,15 @@ def test_runner_checkpoint_resume_and_export(bank, tmp_path):
                        resume=True, quiet=True)
     assert r3.iteration == 5 and len(r3.log_path.read_text().splitlines()) == 6
 
+    # the exploration std is the config's, not the checkpoint's, on resume (a changed log_std takes effect)
+    cfg4 = _cfg(tmp_path, max_iters=1)
+    cfg4.ppo.log_std = -2.2
+    r4 = TeacherRunner(cfg4, bank=bank, resume=True, quiet=True)
+    assert r4.iteration == 5
+    torch.testing.assert_close(r4.model.log_std, torch.full_like(r4.model.log_std, -2.2))
+    for a, b in zip([p for n, p in r2.model.named_parameters()], [p for n, p in r4.model.named_parameters()]):
+        torch.testing.assert_close(a.detach(), b.detach())
+
     from physhmr.policies.bundle import load_bundle
     from physhmr.training.export import export_teacher_bundle, onnx_parity
     folder = export_teacher_bundle(r2.model, tmp_path / "bundle", r2.cfg, r2.steps)

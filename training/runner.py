@@ -341,6 +341,8 @@ class TeacherRunner(RunnerBase):
     def load_checkpoint(self) -> None:
         ck = self._load_checkpoint_file()
         self.model.load_state_dict(ck["model"])
+        with torch.no_grad():  # the exploration std is a fixed hyperparameter: the config's value governs a resumed run
+            self.model.log_std.fill_(float(self.cfg.ppo.log_std))
         self.ppo.opt.load_state_dict(ck["optim"])
         self.ppo.lr = ck.get("lr", self.ppo.lr)
         self.iteration, self.steps, self.wall = ck["iteration"], ck["steps"], ck["wall"]
