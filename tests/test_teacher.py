@@ -225,7 +225,7 @@ def test_runner_checkpoint_resume_and_export(bank, tmp_path):
     r4 = TeacherRunner(cfg4, bank=bank, resume=True, quiet=True)
     assert r4.iteration == 5
     torch.testing.assert_close(r4.model.log_std, torch.full_like(r4.model.log_std, -2.2))
-    for a, b in zip([p for n, p in r2.model.named_parameters()], [p for n, p in r4.model.named_parameters()]):
+    for a, b in zip(r2.model.parameters(), r4.model.parameters()):
         torch.testing.assert_close(a.detach(), b.detach())
 
     from physhmr.policies.bundle import load_bundle
