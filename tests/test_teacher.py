@@ -175,6 +175,30 @@ def test_curriculum_success_leaves_rest_starts_out(bank, tmp_path):
     rows = list(csv.DictReader(open(r.log_path)))
     assert sum(int(x["episode/rest_count"]) for x in rows) > 0 and r.recent == []
     assert all(float(x["episode/rest_failed"]) == 1.0 for x in rows if int(x["episode/rest_count"]))
+    # the failures steer the sampling, not the gate: its per-clip EMA counts tracking episodes only
+    assert (r.env.fail_ema > 0.5).any() and (r.env.track_fail_ema == 0.5).all()
+    assert all(float(x["curriculum/success"]) == 0.5 for x in rows)
+
+
+def test_curriculum_gate_weighs_every_unlocked_clip_equally(bank, tmp_path):
+    cfg = _cfg(tmp_path)
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.fail_ema[:] = env.track_fail_ema[:] = [0.9, 0.0]  # clip 0 fails, clip 1 is learned
+    assert env.clip_weights()[0] > 0.9  # hard negatives: episodes as sampled would succeed ~10 %
+    assert env.uniform_success() == pytest.approx(0.55)
+    env.set_active_clips(np.array([1]))
+    assert env.uniform_success() == pytest.approx(1.0)
+    # tracking episodes that fail move the gate's EMA of their clip
+    cfg.env.termination_distance = 1e-4
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    ended = []
+    for _ in range(3):
+        ended += env.step(np.zeros((8, 69)))[3]["episodes"]
+    assert ended and all(e.failed and not e.rest for e in ended)
+    hit = sorted({e.clip for e in ended})
+    assert (env.track_fail_ema[hit] > 0.5).all() and env.uniform_success() < 0.5
+    np.testing.assert_array_equal(env.track_fail_ema, env.fail_ema)
 
 
 def test_update_threads_only_during_the_update(bank, tmp_path):
@@ -202,6 +226,7 @@ def test_runner_checkpoint_resume_and_export(bank, tmp_path):
     w = [p.detach().clone() for p in r.model.parameters()]
     r2 = TeacherRunner(_cfg(tmp_path, max_iters=2), bank=bank, resume=True, quiet=True)
     assert r2.iteration == 3 and r2.steps == r.steps
+    np.testing.assert_array_equal(r2.env.track_fail_ema, r.env.track_fail_ema)
     for a, b in zip(w, r2.model.parameters()):
         torch.testing.assert_close(a, b.detach())
     torch.testing.assert_close(r.model.obs_norm.mean, r2.model.obs_norm.mean)
@@ -227,6 +252,17 @@ def test_runner_checkpoint_resume_and_export(bank, tmp_path):
     torch.testing.assert_close(r4.model.log_std, torch.full_like(r4.model.log_std, -2.2))
     for a, b in zip(r2.model.parameters(), r4.model.parameters()):
         torch.testing.assert_close(a.detach(), b.detach())
+
+    # a checkpoint from before the gate's own EMA: the all-episode EMA stands in for it
+    ck = torch.load(r2.checkpoint_path, weights_only=False)
+    ck["fail_ema"] = np.array([0.3, 0.7])
+    del ck["track_fail_ema"]
+    old = tmp_path / "old" / "checkpoint.pt"
+    old.parent.mkdir()
+    torch.save(ck, old)
+    r5 = TeacherRunner(_cfg(tmp_path / "old"), bank=bank, resume=True, quiet=True)
+    np.testing.assert_array_equal(r5.env.track_fail_ema, [0.3, 0.7])
+    np.testing.assert_array_equal(r5.env.fail_ema, [0.3, 0.7])
 
     from physhmr.policies.bundle import load_bundle
     from physhmr.training.export import export_teacher_bundle, onnx_parity

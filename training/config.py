@@ -57,8 +57,10 @@ class EnvConfig:
     ])
     """Content-name prefixes unlocked stage by stage (walk → gestures → run/dash → punch/kick/dance)."""
     curriculum_success: float = 0.8
-    """Advance a stage when the rolling episode success on the unlocked clips reaches this (episodes that
-    began at rest are left out: the ``episode/rest_failed`` column reports them)."""
+    """Advance a stage when the tracking success on the unlocked clips, each clip weighted equally (1 - the
+    mean of the per-clip failure EMAs of the episodes not begun at rest; log column ``curriculum/success``),
+    reaches this.  Until session 8 the gate was the success of the episodes as sampled, which hard-negative
+    mining holds near 0.55 whatever the policy: the run sat in stage 2 from 34.9 M steps on."""
     curriculum_min_iters: int = 50
     """... and at least this many iterations were spent on the stage."""
     init_noise: float = 0.0

@@ -76,6 +76,10 @@ class ImitationEnv:
         self.noise_rng = np.random.default_rng([seed, 0x6E6F6973])
         """Reference noise draws (its own stream: the clip sampling is the same with or without it)."""
         self.fail_ema = np.full(bank.num_clips, 0.5)
+        """Per clip: EMA of episode failures (every episode; the hard-negative sampling weights)."""
+        self.track_fail_ema = np.full(bank.num_clips, 0.5)
+        """Per clip: the same EMA over the tracking episodes only (not begun at rest): the curriculum's gate
+        (:meth:`uniform_success`)."""
         self.set_active_clips(np.arange(bank.num_clips) if clip_ids is None else clip_ids)
         self.scale = cfg.action_scale * sk.ACTION_SCALE
 
@@ -85,6 +89,12 @@ class ImitationEnv:
         if clip_ids.size == 0:
             raise ValueError("ImitationEnv: no clips selected for training")
         self.active = clip_ids
+
+    def uniform_success(self) -> float:
+        """Tracking success as if every active clip were drawn equally often: 1 - the mean of
+        ``track_fail_ema`` over them.  (The success of the episodes as sampled is lower by construction:
+        hard-negative mining draws the failing clips most.)"""
+        return 1.0 - float(self.track_fail_ema[self.active].mean())
 
     def clip_weights(self) -> np.ndarray:
         if self.cfg.hard_negative:
@@ -253,6 +263,8 @@ class ImitationEnv:
                 info["episodes"].append(Episode(c, int(self.steps[i]), failed, float(self.ret[i]),
                                                   bool(self.at_rest[i])))
                 self.fail_ema[c] = (1 - a) * self.fail_ema[c] + a * float(failed)
+                if not self.at_rest[i]:
+                    self.track_fail_ema[c] = (1 - a) * self.track_fail_ema[c] + a * float(failed)
             self._reset_envs(ids)
         obs = self.observe()
         info["terminal_obs"] = terminal_obs if terminal_obs is not None else obs

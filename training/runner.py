@@ -331,7 +331,7 @@ class TeacherRunner(RunnerBase):
             "model": self.model.state_dict(), "optim": self.ppo.opt.state_dict(), "lr": self.ppo.lr,
             "iteration": self.iteration, "steps": self.steps, "wall": self.wall,
             "stage": self.curriculum.stage, "iters_in_stage": self.curriculum.iters_in_stage,
-            "fail_ema": self.env.fail_ema.copy(), "clip_names": list(self.bank.names),
+            "fail_ema": self.env.fail_ema.copy(), "track_fail_ema": self.env.track_fail_ema.copy(), "clip_names": list(self.bank.names),
             "rng": {"numpy_env": self.env.rng.bit_generator.state, "numpy_noise": self.env.noise_rng.bit_generator.state,
                     "torch": torch.get_rng_state(),
                     "gen": self.gen.get_state(), "python": random.getstate(), "np_global": np.random.get_state()},
@@ -348,11 +348,13 @@ class TeacherRunner(RunnerBase):
         self.iteration, self.steps, self.wall = ck["iteration"], ck["steps"], ck["wall"]
         self.curriculum.stage, self.curriculum.iters_in_stage = ck["stage"], ck["iters_in_stage"]
         names = ck.get("clip_names", [])
-        if names == list(self.bank.names):
-            self.env.fail_ema[:] = ck["fail_ema"]
-        else:  # library changed: carry failure rates over by name
-            old = dict(zip(names, ck["fail_ema"]))
-            self.env.fail_ema[:] = [old.get(n, 0.5) for n in self.bank.names]
+        # (checkpoints before session 8 have no tracking-only EMA: the all-episode one stands in for it)
+        for attr, key in (("fail_ema", "fail_ema"), ("track_fail_ema", "track_fail_ema" if "track_fail_ema" in ck else "fail_ema")):
+            if names == list(self.bank.names):
+                getattr(self.env, attr)[:] = ck[key]
+            else:  # library changed: carry failure rates over by name
+                old = dict(zip(names, ck[key]))
+                getattr(self.env, attr)[:] = [old.get(n, 0.5) for n in self.bank.names]
         self.env.set_active_clips(self.curriculum.clip_ids())
         rng = ck["rng"]
         if self.rank == 0:
@@ -395,16 +397,20 @@ class TeacherRunner(RunnerBase):
         self.iteration += 1
         self.steps += n_steps
         self.wall += t2 - t0
-        # success (the curriculum's gate) on the tracking episodes: rest starts are logged on their own
+        # success of the tracking episodes as sampled (logged; rest starts are logged on their own) and the
+        # curriculum's gate: the same per clip, averaged uniformly over the unlocked clips (the sampled
+        # success sits far below it by construction: hard-negative mining draws the failing clips)
         self.recent = (self.recent + [(e.clip, e.failed) for e in eps if not e.rest])[-400:]
         success = 1.0 - float(np.mean([f for _, f in self.recent])) if self.recent else 0.0
-        if self.curriculum.maybe_advance(success, cfg.env.curriculum_success, cfg.env.curriculum_min_iters):
+        gate = self.env.uniform_success()
+        if self.curriculum.maybe_advance(gate, cfg.env.curriculum_success, cfg.env.curriculum_min_iters):
             self.env.set_active_clips(self.curriculum.clip_ids())
             self.recent = []
         row = {"iteration": self.iteration, "steps": self.steps, "wall_s": round(self.wall, 2),
                "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
                "update_s": round(t2 - t1, 3), "stage": self.curriculum.stage, "active_clips": len(self.env.active)}
         row.update(rollout_columns(terms_sum, cfg.ppo.horizon, eps, success))
+        row["curriculum/success"] = round(gate, 4)
         row["sim/diverged"] = diverged
         row.update({k: round(v, 6) for k, v in logs.items()})
         row["mem/max_rss_mb"] = max_rss_mb()
