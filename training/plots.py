@@ -32,7 +32,8 @@ def plot_training_log(log: str | Path, out: str | Path | None = None) -> Path:
     panels = [
         ("reward per step", [k for k in c if k.startswith("reward/")]),
         ("episode", ["episode/length"]),
-        ("success / stage / rest starts failed", ["episode/success", "stage", "episode/rest_failed"]),
+        ("success / curriculum gate / stage / rest starts failed",
+         ["episode/success", "curriculum/success", "stage", "episode/rest_failed"]),
         ("throughput (steps/s)", ["steps_per_s"]),
     ]
     if "distill/rmse_rad" in c:  # the student's log
