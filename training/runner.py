@@ -331,7 +331,8 @@ class TeacherRunner(RunnerBase):
             "model": self.model.state_dict(), "optim": self.ppo.opt.state_dict(), "lr": self.ppo.lr,
             "iteration": self.iteration, "steps": self.steps, "wall": self.wall,
             "stage": self.curriculum.stage, "iters_in_stage": self.curriculum.iters_in_stage,
-            "fail_ema": self.env.fail_ema.copy(), "track_fail_ema": self.env.track_fail_ema.copy(), "clip_names": list(self.bank.names),
+            "fail_ema": self.env.fail_ema.copy(), "track_fail_ema": self.env.track_fail_ema.copy(),
+            "clip_names": list(self.bank.names),
             "rng": {"numpy_env": self.env.rng.bit_generator.state, "numpy_noise": self.env.noise_rng.bit_generator.state,
                     "torch": torch.get_rng_state(),
                     "gen": self.gen.get_state(), "python": random.getstate(), "np_global": np.random.get_state()},
@@ -348,13 +349,14 @@ class TeacherRunner(RunnerBase):
         self.iteration, self.steps, self.wall = ck["iteration"], ck["steps"], ck["wall"]
         self.curriculum.stage, self.curriculum.iters_in_stage = ck["stage"], ck["iters_in_stage"]
         names = ck.get("clip_names", [])
-        # (checkpoints before session 8 have no tracking-only EMA: the all-episode one stands in for it)
-        for attr, key in (("fail_ema", "fail_ema"), ("track_fail_ema", "track_fail_ema" if "track_fail_ema" in ck else "fail_ema")):
-            if names == list(self.bank.names):
-                getattr(self.env, attr)[:] = ck[key]
-            else:  # library changed: carry failure rates over by name
-                old = dict(zip(names, ck[key]))
-                getattr(self.env, attr)[:] = [old.get(n, 0.5) for n in self.bank.names]
+        same_clips = names == list(self.bank.names)
+        for attr in ("fail_ema", "track_fail_ema"):
+            # (checkpoints before session 8 have no tracking-only EMA: the all-episode one stands in for it)
+            saved = ck.get(attr, ck["fail_ema"])
+            if not same_clips:  # library changed: carry failure rates over by name
+                old = dict(zip(names, saved))
+                saved = [old.get(n, 0.5) for n in self.bank.names]
+            getattr(self.env, attr)[:] = saved
         self.env.set_active_clips(self.curriculum.clip_ids())
         rng = ck["rng"]
         if self.rank == 0:
