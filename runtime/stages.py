@@ -32,6 +32,7 @@ from physhmr.runtime.camera import (CameraModel, CameraPose, Intrinsics, StaticC
                                     resolve_intrinsics)
 from physhmr.runtime.pose import LANDMARK_INDEX, NUM_LANDMARKS, PoseConfig, PoseEstimator, PoseResult
 from physhmr.runtime.sources import Frame, SyntheticSource
+from physhmr.runtime.synthetic_view import look_at  # noqa: F401  (the one camera look-at; run_cli and tests import it from here too)
 from physhmr.sim import obs_spec
 from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk
@@ -121,22 +122,6 @@ class RecordedPoseStage:
 
 
 # ---------------------------------------------------------------------------------- camera
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """4 x 4 camera-to-world (OpenCV axes: x right, y down, z forward) looking from eye at target."""
-    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:
-        raise ValueError("look_at: view direction parallel to up")
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
-
 
 def fixed_camera(K: np.ndarray, T_c2w: np.ndarray, size: tuple[int, int], source: str = "known") -> CameraModel:
     """A CameraModel for a camera whose pose is known (virtual cameras, recordings)."""

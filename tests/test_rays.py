@@ -6,21 +6,8 @@ import numpy as np
 import pytest
 
 from physhmr.sim import rotations as rot
+from physhmr.runtime.synthetic_view import look_at
 from physhmr.sim.rays import heading_yaw, project_points, ray_directions, ray_displacements
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """Camera-to-world (OpenCV axes: x right, y down, z forward) looking from eye at target."""
-    eye, target, up = (np.asarray(v, float) for v in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def intrinsics(f=600.0, w=640, h=480) -> np.ndarray:
