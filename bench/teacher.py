@@ -10,36 +10,27 @@ Training and the raw rate are measured back to back in one run.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import resource
 import tempfile
-import time
+from pathlib import Path
 
-import mujoco
-import mujoco.rollout
 import numpy as np
 
-from physhmr.sim.humanoid import build_model
 from physhmr.sim.physics_spec import PHYSICS_SPEC
 
 
+def _bench_sim():
+    """bench/sim.py as a module: its ``raw`` is the one raw-rollout measurement both benchmarks use."""
+    spec = importlib.util.spec_from_file_location("physhmr_bench_sim", Path(__file__).with_name("sim.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def raw_mj_step_rate(nthread: int, n: int, seconds: float = 3.0) -> float:
-    model = build_model()
-    d0 = mujoco.MjData(model)
-    mujoco.mj_forward(model, d0)
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    state = np.empty(mujoco.mj_stateSize(model, spec))
-    mujoco.mj_getState(model, d0, state, spec)
-    init = np.tile(state, (n, 1))
-    nstep = 8 * PHYSICS_SPEC.steps_per_control
-    ctrl = np.zeros((n, nstep, model.nu))
-    datas = [mujoco.MjData(model) for _ in range(nthread)]
-    steps = 0
-    with mujoco.rollout.Rollout(nthread=nthread) as r:
-        t0 = time.perf_counter()
-        while time.perf_counter() - t0 < seconds:
-            r.rollout(model, datas, init, ctrl, nstep=nstep)
-            steps += n * nstep
-    return steps / (time.perf_counter() - t0)
+    """Raw ``mujoco.rollout`` mj_step/s of the same model, envs and threads (bench/sim.py's ``raw``)."""
+    return _bench_sim().raw(n, nthread, seconds, np.random.default_rng(0)) * PHYSICS_SPEC.steps_per_control
 
 
 def main(argv=None):
