@@ -88,7 +88,7 @@ class DemoResult:
 def demo_camera(clip, size=(640, 480), hfov_deg: float = 65.0):
     """A virtual camera beside the motion's path, looking at its middle (OpenCV axes)."""
     from physhmr.runtime.sources import VirtualCamera
-    from physhmr.runtime.stages import look_at
+    from physhmr.runtime.synthetic_view import look_at
     root = clip.root_pos[:, :2]
     centre = 0.5 * (root.min(0) + root.max(0))
     extent = float(np.linalg.norm(root.max(0) - root.min(0)))

@@ -32,7 +32,7 @@ from physhmr.runtime.camera import (CameraModel, CameraPose, Intrinsics, StaticC
                                     resolve_intrinsics)
 from physhmr.runtime.pose import LANDMARK_INDEX, NUM_LANDMARKS, PoseConfig, PoseEstimator, PoseResult
 from physhmr.runtime.sources import Frame, SyntheticSource
-from physhmr.runtime.synthetic_view import look_at  # noqa: F401  (the one camera look-at; run_cli and tests import it from here too)
+from physhmr.runtime.synthetic_view import look_at
 from physhmr.sim import obs_spec
 from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk

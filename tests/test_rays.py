@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from physhmr.sim import rotations as rot
 from physhmr.runtime.synthetic_view import look_at
+from physhmr.sim import rotations as rot
 from physhmr.sim.rays import heading_yaw, project_points, ray_directions, ray_displacements
 
 

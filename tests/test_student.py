@@ -95,7 +95,7 @@ def test_runtime_fields_are_the_shared_builder():
     s = BodyState(rng.normal(size=(1, 24, 3)), q, rng.normal(size=(1, 24, 3)), rng.normal(size=(1, 24, 3)))
     sites = rng.normal(size=(len(sk.SITE_NAMES), 3))
     K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
-    from physhmr.runtime.stages import look_at
+    from physhmr.runtime.synthetic_view import look_at
     cam = fixed_camera(K, look_at([-3, 0, 1.2], [0, 0, 1]), (640, 480))
     pose = SimpleNamespace(landmarks_px=rng.uniform(0, 600, (33, 2)), confidence=rng.uniform(0, 1, 33))
     feat = rng.normal(size=obs_spec.FEATURE_DIM)
