@@ -30,6 +30,12 @@ class BodyState:
     def from_sim(cls, sim) -> "BodyState":
         return cls(sim.body_pos, sim.body_quat, sim.body_vel, sim.body_angvel)
 
+    def take(self, ids) -> "BodyState":
+        """The humanoids ``ids`` (an index array or ``None`` for all)."""
+        if ids is None:
+            return self
+        return BodyState(self.body_pos[ids], self.body_quat[ids], self.body_vel[ids], self.body_angvel[ids])
+
 
 def _hinv(root_quat: np.ndarray, nb: int) -> np.ndarray:
     h = heading_quat_inv(root_quat)  # (N, 4)

@@ -42,6 +42,48 @@ def test_time_out_bootstraps_value():
     assert float(p.storage.rewards[0, 1]) == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("critic_obs_dim", [None, 7])
+def test_batched_values_equal_per_step_values(critic_obs_dim):
+    """act(value=False) defers the critic to compute_returns: the same values, time-out bootstraps,
+    returns and advantages as evaluating it at every step (asymmetric critic too)."""
+    cfg = PPOConfig(horizon=6, gamma=0.9, actor_hidden=[16], critic_hidden=[16])
+    torch.manual_seed(0)
+    m = ActorCritic(5, 2, cfg, critic_obs_dim=critic_obs_dim)
+    gen = torch.Generator().manual_seed(1)
+    steps = []
+    for t in range(cfg.horizon):
+        o = torch.randn(4, 5, generator=gen)
+        c = torch.randn(4, 7, generator=gen) if critic_obs_dim else None
+        term = torch.randn(4, 5, generator=gen)
+        tc = torch.randn(4, 7, generator=gen) if critic_obs_dim else None
+        tout = torch.rand(4, generator=gen) < 0.4
+        done = tout | (torch.rand(4, generator=gen) < 0.2)
+        steps.append((o, c, term, tc, torch.randn(4, generator=gen), done, tout))
+    last = torch.randn(4, 5, generator=gen)
+    last_c = torch.randn(4, 7, generator=gen) if critic_obs_dim else None
+    assert any(s[6].any() for s in steps)
+    out = []
+    for per_step in (True, False):
+        p = PPO(m, cfg, num_envs=4, obs_dim=5, act_dim=2, critic_obs_dim=critic_obs_dim)
+        torch.manual_seed(2)
+        for o, c, term, tc, r, done, tout in steps:
+            a, lp, v = p.act(o, c, value=per_step)
+            assert (v is None) != per_step
+            p.process_env_step(o, a, lp, v, r, done, tout, term, critic_obs=c, terminal_critic_obs=tc)
+        p.compute_returns(last, last_c)
+        s = p.storage
+        out.append([x.clone() for x in (s.values, s.rewards, s.returns, s.advantages, s.actions)])
+    for a, b in zip(*out):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    # mixing the two ways within one rollout is refused
+    p = PPO(m, cfg, num_envs=4, obs_dim=5, act_dim=2, critic_obs_dim=critic_obs_dim)
+    o, c, term, tc, r, done, tout = steps[0]
+    a, lp, v = p.act(o, c)
+    p.process_env_step(o, a, lp, v, r, done, tout, term, critic_obs=c, terminal_critic_obs=tc)
+    with pytest.raises(ValueError, match="every step"):
+        p.process_env_step(o, a, lp, None, r, done, tout, term, critic_obs=c, terminal_critic_obs=tc)
+
+
 def test_running_norm_matches_numpy():
     rng = np.random.default_rng(0)
     n = RunningNorm(4, clip=100.0, eps=0.0)

@@ -204,10 +204,19 @@ def test_student_env_shapes_targets_and_no_ground_truth(tmp_path):
     np.testing.assert_array_equal(obs2["student"], obs["student"])
     assert np.abs(obs2["teacher"] - obs["teacher"]).max() > 0.1
     bank.body_pos -= 0.3
-    for _ in range(5):
-        obs, rew, done, info = env.step_targets(env.teacher_targets(obs))
+    resets = 0
+    for k in range(8):
+        tg = env.teacher_targets(obs) + (0.0 if k < 5 else np.random.default_rng(k).normal(0, 1.5, (4, 69)))
+        obs, rew, done, info = env.step_targets(tg)
         assert np.isfinite(rew).all() and info["amp_windows"].shape == (4, 10, 163)
         assert set(info["terms"]) == {"pos", "rot", "vel", "angvel", "power", "energy"}
+        # only the reset envs' rows are observed again after auto-resets: the same as observing all
+        fresh = env.observe()
+        for key in ("student", "teacher"):
+            np.testing.assert_array_equal(obs[key], fresh[key])
+            np.testing.assert_array_equal(info["terminal_obs"][key][~done], obs[key][~done])
+        resets += int(done.sum())
+    assert resets > 0  # the perturbed steps end episodes
     np.testing.assert_allclose(student_targets(np.zeros((1, 69)))[0], sk.ACTION_OFFSET)
     np.testing.assert_allclose(student_targets(np.full((1, 69), 5.0))[0], sk.ACTION_OFFSET + sk.ACTION_SCALE)
 

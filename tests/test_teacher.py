@@ -49,6 +49,25 @@ def test_env_shapes_rsi_and_zero_residual_tracks(bank):
     assert fails == 0  # the PD feed-forward base alone tracks a standing wave
 
 
+def test_step_observes_reset_envs_only_and_matches_a_full_observation(bank):
+    """After auto-resets a step recomputes only the reset envs' rows; the result equals observing every
+    env afresh, and the terminal observation is the pre-reset one (equal elsewhere)."""
+    cfg = _cfg("/tmp/unused")
+    cfg.env.termination_distance = 0.05  # frequent resets
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    rng = np.random.default_rng(0)
+    resets = 0
+    for _ in range(12):
+        obs, rew, done, info = env.step(rng.normal(0, 1.0, (8, 69)))
+        np.testing.assert_array_equal(obs, env.observe())
+        np.testing.assert_array_equal(info["terminal_obs"][~done], obs[~done])
+        if done.any():
+            assert np.abs(info["terminal_obs"][done] - obs[done]).max() > 0
+        resets += int(done.sum())
+    assert resets > 0
+
+
 def test_reference_noise_is_seen_not_rewarded(bank):
     from physhmr.training.rewards import imitation_terms
 

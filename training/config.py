@@ -138,6 +138,10 @@ class PPOConfig:
     with the cores to itself: beside another busy process the update took 12.7 s instead of 1.4 (keep 1 then)."""
     critic_warmup_iters: int = 10
     """Iterations at the start that update only the critic (the policy stays frozen)."""
+    batched_values: bool = True
+    """Evaluate the critic once on the whole rollout (and its time-outs' terminal states) after it, with the
+    update's threads, instead of at every step: the same values (the critic is fixed during a rollout),
+    two fewer small forward passes per control step (from session 10; ``false``: per step as before)."""
 
 
 @dataclass

@@ -177,23 +177,29 @@ class ImitationEnv:
     def sim_state(self) -> BodyState:
         return BodyState.from_sim(self.sim)
 
-    def next_ref_index(self) -> np.ndarray:
-        return self.bank.index(self.clip, self.frame + 1)
+    def next_ref_index(self, ids: np.ndarray | None = None) -> np.ndarray:
+        if ids is None:
+            return self.bank.index(self.clip, self.frame + 1)
+        return self.bank.index(self.clip[ids], self.frame[ids] + 1)
 
-    def observed_reference(self, g: np.ndarray) -> BodyState:
-        """The reference state at bank rows ``g`` as the policy sees it: clean, or for the episodes drawn by
-        ``env.ref_noise_share`` shifted by their offset and jittered per body (velocities stay clean)."""
+    def observed_reference(self, g: np.ndarray, ids: np.ndarray | None = None) -> BodyState:
+        """The reference state at bank rows ``g`` (of envs ``ids``, default all) as the policy sees it: clean,
+        or for the episodes drawn by ``env.ref_noise_share`` shifted by their offset and jittered per body
+        (velocities stay clean)."""
         ref = self.bank.state(g)
-        if not self.ref_noisy.any():
+        noisy = self.ref_noisy if ids is None else self.ref_noisy[ids]
+        if not noisy.any():
             return ref
-        m = self.ref_noisy
+        m = noisy
+        offset = self.ref_offset if ids is None else self.ref_offset[ids]
         pos = ref.body_pos.copy()
         jitter = self.noise_rng.normal(0.0, self.cfg.ref_noise_body, (int(m.sum()),) + pos.shape[1:])
-        pos[m] += self.ref_offset[m][:, None, :] + jitter
+        pos[m] += offset[m][:, None, :] + jitter
         return BodyState(pos, ref.body_quat, ref.body_vel, ref.body_angvel)
 
-    def observe(self) -> np.ndarray:
-        return teacher_obs(self.sim_state(), self.observed_reference(self.next_ref_index()))
+    def observe(self, ids: np.ndarray | None = None) -> np.ndarray:
+        """The policy's observation of envs ``ids`` (default all), row-wise."""
+        return teacher_obs(self.sim_state().take(ids), self.observed_reference(self.next_ref_index(ids), ids))
 
     def base_targets(self) -> np.ndarray:
         g = self.next_ref_index()
@@ -252,9 +258,8 @@ class ImitationEnv:
         info = {"time_outs": time_out, "terms": terms, "episodes": [], "diverged": int(diverged.sum()),
                 "terminated": terminated}
         self.after_step(info)
-        terminal_obs = None
+        obs = self.observe()  # of every env before auto-resets: the time-outs' bootstrapping target
         if done.any():
-            terminal_obs = self.observe()  # before reset: bootstrapping target for time-outs
             ids = np.nonzero(done)[0]
             a = self.cfg.hard_negative_ema
             for i in ids:
@@ -266,6 +271,17 @@ class ImitationEnv:
                 if not self.at_rest[i]:
                     self.track_fail_ema[c] = (1 - a) * self.track_fail_ema[c] + a * float(failed)
             self._reset_envs(ids)
-        obs = self.observe()
-        info["terminal_obs"] = terminal_obs if terminal_obs is not None else obs
+            info["terminal_obs"] = obs
+            obs = _replace_rows(obs, ids, self.observe(ids))  # only the reset envs' observations changed
+        else:
+            info["terminal_obs"] = obs
         return obs, reward.astype(np.float32), done, info
+
+
+def _replace_rows(obs, ids: np.ndarray, rows):
+    """A copy of ``obs`` (an array, or a dict of arrays, with one row per env) with rows ``ids`` replaced."""
+    if isinstance(obs, dict):
+        return {k: _replace_rows(v, ids, rows[k]) for k, v in obs.items()}
+    out = obs.copy()
+    out[ids] = rows
+    return out

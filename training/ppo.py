@@ -153,7 +153,8 @@ class RolloutStorage:
         self.mask[self.t] = 1.0 if mask is None else mask.float()
         self.actions[self.t] = actions
         self.logp[self.t] = logp
-        self.values[self.t] = values
+        if values is not None:  # None: PPO.compute_returns fills the rollout's values in one pass
+            self.values[self.t] = values
         self.rewards[self.t] = rewards
         self.dones[self.t] = dones
         self.t += 1
@@ -192,28 +193,58 @@ class PPO:
 
     # -- rollout
     @torch.no_grad()
-    def act(self, obs: torch.Tensor, critic_obs: torch.Tensor | None = None):
+    def act(self, obs: torch.Tensor, critic_obs: torch.Tensor | None = None, value: bool = True):
+        """(action, log-prob, value) at ``obs``; ``value=False`` leaves the value to :meth:`compute_returns`
+        (``None`` here), which evaluates the critic on the whole rollout in one batched pass: the critic
+        does not change during a rollout, so the values are the same, at a fraction of the per-step cost."""
         mean = self.model.act_mean(obs)
         std = torch.exp(self.model.log_std)
         dist_ = torch.distributions.Normal(mean, std)
         a = dist_.sample()
-        return a, dist_.log_prob(a).sum(-1), self.model.value(obs, critic_obs)
+        return a, dist_.log_prob(a).sum(-1), (self.model.value(obs, critic_obs) if value else None)
 
     @torch.no_grad()
     def process_env_step(self, obs, actions, logp, values, rewards, dones, time_outs, terminal_obs,
                          critic_obs=None, terminal_critic_obs=None, mask=None) -> None:
+        """Store one step.  ``values`` ``None`` (from ``act(..., value=False)``): the time-outs' bootstrap
+        values are deferred with them to :meth:`compute_returns`."""
         rewards = rewards.clone()
+        if self.storage.t == 0:
+            self._pending = []
+            self._deferred = values is None
+        if (values is None) != self._deferred:
+            raise ValueError("PPO.process_env_step: give values on every step of a rollout or on none")
         if time_outs.any():
             tc = terminal_critic_obs[time_outs] if terminal_critic_obs is not None else None
-            v_T = self.model.value(terminal_obs[time_outs], tc)
-            rewards[time_outs] += self.cfg.gamma * v_T
+            if self._deferred:
+                self._pending.append((self.storage.t, torch.nonzero(time_outs).squeeze(-1),
+                                      terminal_obs[time_outs].clone(), None if tc is None else tc.clone()))
+            else:
+                rewards[time_outs] += self.cfg.gamma * self.model.value(terminal_obs[time_outs], tc)
         self.storage.add(obs, actions, logp, values, rewards, dones.float(), critic_obs, mask)
 
     @torch.no_grad()
     def compute_returns(self, last_obs: torch.Tensor, last_critic_obs: torch.Tensor | None = None) -> None:
         s = self.storage
+        if getattr(self, "_deferred", False) and s.t > 0:
+            self._fill_deferred_values()
         last_v = self.model.value(last_obs, last_critic_obs)
         s.returns, s.advantages = compute_gae(s.rewards, s.values, s.dones, last_v, self.cfg.gamma, self.cfg.lam)
+
+    def _fill_deferred_values(self) -> None:
+        """The rollout's values, and its time-outs' γ·V(s_T) bootstraps, in one critic pass each."""
+        s = self.storage
+        n = s.T * s.N
+        cobs = s.critic_obs.reshape(n, -1) if s.critic_obs is not None else None
+        s.values.copy_(self.model.value(s.obs.reshape(n, -1), cobs).reshape(s.T, s.N))
+        if self._pending:
+            t_idx = torch.cat([torch.full_like(ids, t) for t, ids, _, _ in self._pending])
+            e_idx = torch.cat([ids for _, ids, _, _ in self._pending])
+            obs_T = torch.cat([o for _, _, o, _ in self._pending])
+            tc = torch.cat([c for _, _, _, c in self._pending]) if self._pending[0][3] is not None else None
+            s.rewards[t_idx, e_idx] += self.cfg.gamma * self.model.value(obs_T, tc)
+        self._pending = []
+        self._deferred = False
 
     # -- learning
     def update(self, generator: torch.Generator | None = None, policy_frozen: bool = False,

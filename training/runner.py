@@ -378,7 +378,7 @@ class TeacherRunner(RunnerBase):
         eps = []
         diverged = 0
         for _ in range(cfg.ppo.horizon):
-            a, logp, v = self.ppo.act(self.obs)
+            a, logp, v = self.ppo.act(self.obs, value=not cfg.ppo.batched_values)
             obs, rew, done, info = self.env.step(a.numpy())
             obs_t = torch.from_numpy(obs)
             self.ppo.process_env_step(self.obs, a, logp, v, torch.from_numpy(rew), torch.from_numpy(done),
@@ -388,10 +388,10 @@ class TeacherRunner(RunnerBase):
                 terms_sum[k] = terms_sum.get(k, 0.0) + float(val.mean())
             eps += info["episodes"]
             diverged += info["diverged"]
-        self.ppo.compute_returns(self.obs)
         t1 = time.perf_counter()
         rollout_obs = self.ppo.storage.obs.reshape(-1, self.obs_dim).clone()
         with self._update_threads():
+            self.ppo.compute_returns(self.obs)
             logs = self.ppo.update(self.gen, policy_frozen=self.iteration < cfg.ppo.critic_warmup_iters)
         self.model.obs_norm.update(rollout_obs)
         t2 = time.perf_counter()

@@ -213,7 +213,7 @@ class StudentRunner(RunnerBase):
         teacher_share = 0.0
         for t in range(cfg.ppo.horizon):
             s_obs, c_obs = self._tensors(self.obs)
-            a, logp, v = self.ppo.act(s_obs, c_obs)
+            a, logp, v = self.ppo.act(s_obs, c_obs, value=not cfg.ppo.batched_values)
             if not sample:  # DAgger: the student acts with its mean (logp kept consistent with it)
                 with torch.no_grad():
                     a = self.model.act_mean(s_obs)
@@ -240,9 +240,8 @@ class StudentRunner(RunnerBase):
             for k, val in info["terms"].items():
                 terms_sum[k] = terms_sum.get(k, 0.0) + float(val.mean())
             eps += info["episodes"]
-        last_s, last_c = self._tensors(self.obs)
-        self.ppo.compute_returns(last_s, last_c)
         t1 = time.perf_counter()
+        last_s, last_c = self._tensors(self.obs)
         st = self.ppo.storage
         roll_s = st.obs.reshape(-1, S_DIM).clone()
         roll_c = st.critic_obs.reshape(-1, C_DIM).clone()
@@ -254,6 +253,7 @@ class StudentRunner(RunnerBase):
             return coef * dl, {"distill/loss": dl.detach()}
 
         with self._update_threads():
+            self.ppo.compute_returns(last_s, last_c)
             logs = self.ppo.update(self.gen, policy_frozen=phase == "warmup", surrogate=phase == "ppo",
                                    aux_loss=aux if cfg.student.distill else None)
         if cfg.student.distill:

@@ -144,39 +144,46 @@ class StudentEnv(ImitationEnv):
         self.runtime_resets += len(sel)
 
     # ------------------------------------------------------------------ observations
-    def stream_inputs(self):
-        """Per env the stream's inputs at the current tick: feature, τ̄_{t+1}, ray px, conf, K, T̂."""
-        n = self.n
+    def stream_inputs(self, ids: np.ndarray | None = None):
+        """Per env (of ``ids``, default all) the stream's inputs at the current tick: feature, τ̄_{t+1},
+        ray px, conf, K, T̂."""
+        ids = np.arange(self.n) if ids is None else np.asarray(ids)
+        n = len(ids)
         feat = np.empty((n, obs_spec.FEATURE_DIM), np.float32)
         rrn = np.empty((n, 6))
         px = np.empty((n, sk.RAY_SITE_INDEX.size, 2))
         conf = np.empty((n, sk.RAY_SITE_INDEX.size))
         K = np.empty((n, 3, 3))
         T = np.empty((n, 4, 4))
-        for i, so in enumerate(self.stream):
-            t = min(int(self.frame[i]), len(so.feature) - 1)
+        for i, e in enumerate(ids):
+            so = self.stream[e]
+            t = min(int(self.frame[e]), len(so.feature) - 1)
             feat[i], rrn[i], px[i], conf[i] = so.feature[t], so.root_rot_next_cam[t], so.ray_px[t], so.ray_conf[t]
             K[i], T[i] = so.K, so.T_hat_c2w
         return feat, rrn, px, conf, K, T
 
-    def root_estimates(self) -> np.ndarray:
-        """(N, 3) per env the stream's Kin root at the current tick (the "root3d" guidance)."""
-        out = np.empty((self.n, 3))
-        for i, so in enumerate(self.stream):
+    def root_estimates(self, ids: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3) per env (of ``ids``) the stream's Kin root at the current tick (the "root3d" guidance)."""
+        ids = np.arange(self.n) if ids is None else np.asarray(ids)
+        out = np.empty((len(ids), 3))
+        for i, e in enumerate(ids):
+            so = self.stream[e]
             if so.root_estimate is None:
                 raise RuntimeError("student.guidance = 'root3d' needs streams built with root_estimate=True")
-            out[i] = so.root_estimate[min(int(self.frame[i]), len(so.root_estimate) - 1)]
+            out[i] = so.root_estimate[min(int(self.frame[e]), len(so.root_estimate) - 1)]
         return out
 
-    def observe(self) -> dict[str, np.ndarray]:
-        sim = self.sim_state()
-        feat, rrn, px, conf, K, T = self.stream_inputs()
-        s = student_obs(sim, self.sim.site_pos, feat, rrn, px, conf, K, T)
+    def observe(self, ids: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The student's and the teacher's observations of envs ``ids`` (default all), row-wise."""
+        sim = self.sim_state().take(ids)
+        sites = self.sim.site_pos if ids is None else self.sim.site_pos[ids]
+        feat, rrn, px, conf, K, T = self.stream_inputs(ids)
+        s = student_obs(sim, sites, feat, rrn, px, conf, K, T)
         mode = self.student_cfg.guidance
         if mode != "rays":
-            root = self.root_estimates() if mode == "root3d" else None
+            root = self.root_estimates(ids) if mode == "root3d" else None
             s = apply_guidance(s, mode, sim, root)
-        return {"student": s, "teacher": teacher_obs(sim, self.bank.state(self.next_ref_index()))}
+        return {"student": s, "teacher": teacher_obs(sim, self.bank.state(self.next_ref_index(ids)))}
 
     def teacher_targets(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """The teacher's absolute target at the current state (what the student distils)."""
