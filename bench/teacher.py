@@ -1,10 +1,12 @@
 """Teacher-training throughput: (control steps/s × mj_step per control step, during training incl. PPO
 updates) ÷ raw ``mj_step`` rate of the same model on the same threads; time per PPO update; peak RSS.
 
-    python bench/teacher.py [--iters 8] [--envs N] [--library data/bandai_lib.npz]
+    python bench/teacher.py [--rounds 4] [--iters 3] [--envs N] [--library data/bandai_lib.npz]
 
 Uses the walk clips of the library when it exists, else procedural clips (sim/procedural.py).
-Training and the raw rate are measured back to back in one run.
+Training and the raw rate alternate in ``--rounds`` rounds (``--iters`` training iterations, then the raw
+rate for ``--raw-seconds``), so a noisy shared machine affects both sides alike; the ratio is the median of
+the per-round ratios, the other columns medians over rounds.
 """
 
 from __future__ import annotations
@@ -28,20 +30,19 @@ def _bench_sim():
     return mod
 
 
-def raw_mj_step_rate(nthread: int, n: int, seconds: float = 3.0) -> float:
-    """Raw ``mujoco.rollout`` mj_step/s of the same model, envs and threads (bench/sim.py's ``raw``)."""
-    return _bench_sim().raw(n, nthread, seconds, np.random.default_rng(0)) * PHYSICS_SPEC.steps_per_control
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--iters", type=int, default=8)
+    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--iters", type=int, default=3, help="training iterations per round")
+    ap.add_argument("--raw-seconds", type=float, default=1.5, help="raw-rate measurement per round")
     ap.add_argument("--envs", type=int, default=None, help="default: configs/teacher.toml's env.num_envs")
     ap.add_argument("--library", default="data/bandai_lib.npz")
     args = ap.parse_args(argv)
     from physhmr.training.config import load_config
     from physhmr.training.reference import ReferenceBank
     from physhmr.training.runner import TeacherRunner, resolve
+    sim = _bench_sim()
+    rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         cfg = load_config("configs/teacher.toml" if resolve("configs/teacher.toml").is_file() else None,
                           {"env": {"num_envs": args.envs} if args.envs else {}, "run": {"out_dir": tmp, "library": args.library,
@@ -52,17 +53,20 @@ def main(argv=None):
             bank = ReferenceBank.from_clips([procedural.walk(), procedural.wave()])
         r = TeacherRunner(cfg, bank=bank, quiet=True)
         r.iterate()  # warm-up (critic warm-up iteration, allocations)
-        rows = [r.iterate() for _ in range(args.iters)]
-    sps = sum(cfg.ppo.horizon * cfg.env.num_envs for _ in rows) / sum(x["rollout_s"] + x["update_s"] for x in rows)
-    upd = float(np.median([x["update_s"] for x in rows]))
-    roll = float(np.median([x["rollout_s"] for x in rows]))
-    raw = raw_mj_step_rate(cfg.env.nthread, cfg.env.num_envs)
-    ratio = sps * PHYSICS_SPEC.steps_per_control / raw
+        per_round = []
+        for _ in range(args.rounds):
+            rows = [r.iterate() for _ in range(args.iters)]
+            sps = len(rows) * cfg.ppo.horizon * cfg.env.num_envs / sum(x["rollout_s"] + x["update_s"] for x in rows)
+            raw = sim.raw(cfg.env.num_envs, cfg.env.nthread, args.raw_seconds, rng) * PHYSICS_SPEC.steps_per_control
+            per_round.append((sps, raw, sps * PHYSICS_SPEC.steps_per_control / raw,
+                              float(np.median([x["rollout_s"] for x in rows])), float(np.median([x["update_s"] for x in rows]))))
+    sps, raw, ratio, roll, upd = (float(np.median(c)) for c in zip(*per_round))
+    lo, hi = min(x[2] for x in per_round), max(x[2] for x in per_round)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"| envs | threads | training control steps/s | mj_step/s in training | raw mj_step/s | ratio | rollout s/iter | PPO update s/iter | peak RSS MB |")
+    print(f"| envs | threads | training control steps/s | mj_step/s in training | raw mj_step/s | ratio (range over {args.rounds} rounds) | rollout s/iter | PPO update s/iter | peak RSS MB |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     print(f"| {cfg.env.num_envs} | {cfg.env.nthread} | {sps:,.0f} | {sps * PHYSICS_SPEC.steps_per_control:,.0f} | {raw:,.0f} | "
-          f"{ratio:.2f} | {roll:.2f} | {upd:.2f} | {rss:,.0f} |")
+          f"{ratio:.2f} ({lo:.2f}-{hi:.2f}) | {roll:.2f} | {upd:.2f} | {rss:,.0f} |")
 
 
 if __name__ == "__main__":
