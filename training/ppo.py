@@ -190,6 +190,8 @@ class PPO:
         self.lr = cfg.lr
         self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         self.storage = RolloutStorage(cfg.horizon, num_envs, obs_dim, act_dim, critic_obs_dim)
+        self._deferred = False  # this rollout's values are left to compute_returns (act(..., value=False))
+        self._pending: list = []  # its time-outs: (step, env ids, terminal obs, terminal critic obs)
 
     # -- rollout
     @torch.no_grad()
@@ -226,7 +228,7 @@ class PPO:
     @torch.no_grad()
     def compute_returns(self, last_obs: torch.Tensor, last_critic_obs: torch.Tensor | None = None) -> None:
         s = self.storage
-        if getattr(self, "_deferred", False) and s.t > 0:
+        if self._deferred and s.t > 0:
             self._fill_deferred_values()
         last_v = self.model.value(last_obs, last_critic_obs)
         s.returns, s.advantages = compute_gae(s.rewards, s.values, s.dones, last_v, self.cfg.gamma, self.cfg.lam)
