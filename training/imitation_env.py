@@ -187,10 +187,9 @@ class ImitationEnv:
         or for the episodes drawn by ``env.ref_noise_share`` shifted by their offset and jittered per body
         (velocities stay clean)."""
         ref = self.bank.state(g)
-        noisy = self.ref_noisy if ids is None else self.ref_noisy[ids]
-        if not noisy.any():
+        m = self.ref_noisy if ids is None else self.ref_noisy[ids]
+        if not m.any():
             return ref
-        m = noisy
         offset = self.ref_offset if ids is None else self.ref_offset[ids]
         pos = ref.body_pos.copy()
         jitter = self.noise_rng.normal(0.0, self.cfg.ref_noise_body, (int(m.sum()),) + pos.shape[1:])
@@ -259,6 +258,7 @@ class ImitationEnv:
                 "terminated": terminated}
         self.after_step(info)
         obs = self.observe()  # of every env before auto-resets: the time-outs' bootstrapping target
+        info["terminal_obs"] = obs
         if done.any():
             ids = np.nonzero(done)[0]
             a = self.cfg.hard_negative_ema
@@ -271,10 +271,7 @@ class ImitationEnv:
                 if not self.at_rest[i]:
                     self.track_fail_ema[c] = (1 - a) * self.track_fail_ema[c] + a * float(failed)
             self._reset_envs(ids)
-            info["terminal_obs"] = obs
-            obs = _replace_rows(obs, ids, self.observe(ids))  # only the reset envs' observations changed
-        else:
-            info["terminal_obs"] = obs
+            obs = _replace_rows(obs, ids, self.observe(ids))  # a copy: only the reset envs' rows changed
         return obs, reward.astype(np.float32), done, info
 
 
