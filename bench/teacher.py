@@ -2,6 +2,7 @@
 updates) ÷ raw ``mj_step`` rate of the same model on the same threads; time per PPO update; peak RSS.
 
     python bench/teacher.py [--rounds 4] [--iters 3] [--envs N] [--library data/bandai_lib.npz]
+                            [--config configs/teacher.toml] [--set ppo.critic_bf16=false]
 
 Uses the walk clips of the library when it exists, else procedural clips (sim/procedural.py).
 Training and the raw rate alternate in ``--rounds`` rounds (``--iters`` training iterations, then the raw
@@ -37,22 +38,30 @@ def main(argv=None):
     ap.add_argument("--raw-seconds", type=float, default=1.5, help="raw-rate measurement per round")
     ap.add_argument("--envs", type=int, default=None, help="default: configs/teacher.toml's env.num_envs")
     ap.add_argument("--library", default="data/bandai_lib.npz")
+    ap.add_argument("--config", default="configs/teacher.toml")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override as for `physhmr train` (e.g. ppo.critic_bf16=false)")
     args = ap.parse_args(argv)
-    from physhmr.training.config import load_config
+    from physhmr.training.config import load_config, parse_overrides
     from physhmr.training.reference import ReferenceBank
     from physhmr.training.runner import TeacherRunner, resolve
     sim = _bench_sim()
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = load_config("configs/teacher.toml" if resolve("configs/teacher.toml").is_file() else None,
-                          {"env": {"num_envs": args.envs} if args.envs else {}, "run": {"out_dir": tmp, "library": args.library,
-                                                                     "clip_filter": ["walk"], "total_steps": 10 ** 12}})
+        over = parse_overrides(args.set)
+        over.setdefault("env", {}).update({"num_envs": args.envs} if args.envs else {})
+        # full PPO updates from the first iteration (a fresh run's first ppo.critic_warmup_iters iterations
+        # update only the critic: before session 11 they were most of what this benchmark timed)
+        over.setdefault("ppo", {}).setdefault("critic_warmup_iters", 0)
+        over.setdefault("run", {}).update({"out_dir": tmp, "library": args.library, "clip_filter": ["walk"],
+                                           "total_steps": 10 ** 12})
+        cfg = load_config(args.config if resolve(args.config).is_file() else None, over)
         bank = None
         if not resolve(args.library).is_file():
             from physhmr.sim import procedural
             bank = ReferenceBank.from_clips([procedural.walk(), procedural.wave()])
         r = TeacherRunner(cfg, bank=bank, quiet=True)
-        r.iterate()  # warm-up (critic warm-up iteration, allocations)
+        r.iterate()  # warm-up (allocations, first normaliser statistics)
         per_round = []
         for _ in range(args.rounds):
             rows = [r.iterate() for _ in range(args.iters)]

@@ -115,3 +115,82 @@ def test_update_improves_a_bandit():
         p.update()
     end = float(m.act_mean(obs[:1]).detach())
     assert abs(end - 0.5) < 0.5 * abs(start - 0.5)
+
+
+@pytest.mark.parametrize("critic_obs_dim", [None, 9])
+def test_bf16_critic_close_to_float32_and_learns(critic_obs_dim):
+    """ppo.critic_bf16: the same critic weights give values within bf16 rounding of float32's, the
+    parameters and their gradients stay float32, the actor's log-probs are untouched, and the value
+    loss falls under PPO updates as it does in float32."""
+    from physhmr.training.ppo import bf16_native
+    if not bf16_native():
+        pytest.skip("this CPU has no native bfloat16 matrix products (the option would only warn here)")
+    torch.manual_seed(0)
+    cfg32 = PPOConfig(horizon=8, actor_hidden=[64, 32], critic_hidden=[64, 32], lr=1e-3, desired_kl=0.0,
+                      critic_warmup_iters=0)
+    cfg16 = PPOConfig(**{**cfg32.__dict__, "critic_bf16": True})
+    m32 = ActorCritic(12, 3, cfg32, critic_obs_dim=critic_obs_dim)
+    m16 = ActorCritic(12, 3, cfg16, critic_obs_dim=critic_obs_dim)
+    m16.load_state_dict(m32.state_dict())
+    x = torch.randn(256, 12)
+    c = torch.randn(256, critic_obs_dim) if critic_obs_dim else None
+    with torch.no_grad():
+        v32, v16 = m32.value_normalized(x, c), m16.value_normalized(x, c)
+        assert v16.dtype == torch.float32
+        assert torch.allclose(v16, v32, atol=0.02 * float(v32.abs().max()) + 1e-3)
+        assert not torch.equal(v16, v32)  # it did run in bf16
+        a = torch.randn(256, 3)
+        assert torch.equal(m16(x, a, c)[0], m32(x, a, c)[0])  # actor log-probs: float32, identical
+    # learning: regress values onto a fixed function of the observations through PPO.update
+    seen = c if c is not None else x  # what the critic observes
+    target = (seen[:, :3].sum(-1) * 2.0 + 1.0).reshape(8, 32)
+    losses = {}
+    for name, cfg, m in (("fp32", cfg32, m32), ("bf16", cfg16, m16)):
+        p = PPO(m, cfg, num_envs=32, obs_dim=12, act_dim=3, critic_obs_dim=critic_obs_dim)
+        gen = torch.Generator().manual_seed(0)
+        first = last = None
+        for it in range(60):
+            for t in range(cfg.horizon):
+                o = x[t * 32:(t + 1) * 32]
+                co = c[t * 32:(t + 1) * 32] if c is not None else None
+                act, lp, v = p.act(o, co)
+                p.process_env_step(o, act, lp, v, target[t], torch.ones(32, dtype=torch.bool),
+                                   torch.zeros(32, dtype=torch.bool), o, co, co)
+            p.compute_returns(x[:32], c[:32] if c is not None else None)
+            logs = p.update(generator=gen, policy_frozen=True)
+            first = logs["loss/value"] if first is None else first
+            last = logs["loss/value"]
+        assert all(q.dtype == torch.float32 for q in m.parameters())
+        losses[name] = (first, last)
+    for name, (first, last) in losses.items():
+        assert last < 0.05 * first, (name, first, last)
+    assert losses["bf16"][1] < 3.0 * losses["fp32"][1] + 1e-3
+
+
+def test_fused_adam_survives_an_old_checkpoint_and_matches_plain_adam():
+    """make_adam uses the fused kernel; loading an optimiser state saved by plain Adam keeps it fused,
+    and the fused update equals the plain one up to float rounding."""
+    import copy
+
+    from physhmr.training.ppo import load_adam_state, make_adam
+    torch.manual_seed(0)
+    net = torch.nn.Linear(6, 3)
+    ref = torch.nn.Linear(6, 3)
+    ref.load_state_dict(net.state_dict())
+    plain = torch.optim.Adam(ref.parameters(), lr=1e-2)
+    fused = make_adam(net.parameters(), 1e-2)
+    x = torch.randn(32, 6)
+    for _ in range(3):  # a few plain steps, then hand the state over as a resume would
+        plain.zero_grad()
+        ref(x).pow(2).mean().backward()
+        plain.step()
+    net.load_state_dict(ref.state_dict())
+    load_adam_state(fused, copy.deepcopy(plain.state_dict()))  # as from torch.load: no shared tensors
+    assert fused.param_groups[0]["fused"] is True
+    for opt, m in ((plain, ref), (fused, net)):
+        opt.zero_grad()
+        m(x).pow(2).mean().backward()
+        opt.step()
+    for a, b in zip(ref.parameters(), net.parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        assert not torch.equal(a, torch.zeros_like(a))

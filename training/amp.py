@@ -22,7 +22,7 @@ from physhmr.sim import obs_spec
 from physhmr.sim.observations import amp_frame
 
 from .config import AMPConfig
-from .ppo import RunningNorm, mlp
+from .ppo import RunningNorm, load_adam_state, make_adam, mlp
 from .reference import ReferenceBank
 
 FRAME_DIM = obs_spec.AMP_FRAME.size
@@ -83,7 +83,7 @@ class AMP:
             raise ValueError("AMP: no real motion windows (is the train split empty?)")
         self.cfg = cfg
         self.disc = Discriminator(cfg.hidden)
-        self.opt = torch.optim.Adam(self.disc.parameters(), lr=cfg.lr)
+        self.opt = make_adam(self.disc.parameters(), cfg.lr)
         self.real_frames = torch.from_numpy(np.asarray(real_frames, np.float32))
         self.real_windows = torch.from_numpy(np.asarray(real_windows, np.int64))
         self.replay = torch.zeros(cfg.replay_size, WINDOW * FRAME_DIM)
@@ -150,6 +150,6 @@ class AMP:
 
     def load_state_dict(self, d: dict) -> None:
         self.disc.load_state_dict(d["disc"])
-        self.opt.load_state_dict(d["opt"])
+        load_adam_state(self.opt, d["opt"])
         self.replay_n, self.replay_i = 0, 0  # the replay buffer is not checkpointed (refills in a few iterations)
         self.gen.set_state(d["gen"])

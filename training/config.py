@@ -142,6 +142,12 @@ class PPOConfig:
     """Evaluate the critic once on the whole rollout (and its time-outs' terminal states) after it, with the
     update's threads, instead of at every step: the same values (the critic is fixed during a rollout),
     two fewer small forward passes per control step (from session 10; ``false``: per step as before)."""
+    critic_bf16: bool = False
+    """Run the critic's hidden layers in bfloat16 (``torch.autocast``; its output layer, weights, gradients,
+    Adam state and the value targets stay float32): on CPUs with AMX / AVX-512-BF16 its forward + backward is ~3x faster,
+    the PPO update ~30 % (from session 11).  The actor stays float32: its log-probabilities at a log-std
+    of -2.2 would move by more than the clip range under bf16 rounding.  Off by default (slow on CPUs
+    without native bf16: see ``bf16_native``)."""
 
 
 @dataclass

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +61,29 @@ class RunningNorm(nn.Module):
         return torch.clamp((x - m) / s, -self.clip, self.clip)
 
 
+def bf16_native() -> bool:
+    """Whether this CPU has native bfloat16 matrix products for torch (oneDNN: AVX-512-BF16 or AMX)."""
+    try:
+        return bool(torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def make_adam(params, lr: float) -> torch.optim.Adam:
+    """Adam with torch's fused CPU kernel (one pass over all parameters: ~1 ms instead of ~5 for an actor +
+    critic step; the same update up to float rounding)."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
+def load_adam_state(opt: torch.optim.Optimizer, state: dict) -> None:
+    """``opt.load_state_dict(state)`` keeping ``opt``'s own kernel choice (fused/foreach): a checkpoint
+    written before the fused kernel would otherwise switch it back."""
+    kernel = [{k: g.get(k) for k in ("fused", "foreach")} for g in opt.param_groups]
+    opt.load_state_dict(state)
+    for g, kv in zip(opt.param_groups, kernel):
+        g.update(kv)
+
+
 def mlp(inp: int, hidden: list[int], out: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     d = inp
@@ -81,6 +105,10 @@ class ActorCritic(nn.Module):
         self.actor = mlp(obs_dim, cfg.actor_hidden, act_dim)
         self.critic = mlp(critic_obs_dim or obs_dim, cfg.critic_hidden, 1)
         self.register_buffer("log_std", torch.full((act_dim,), float(cfg.log_std)))
+        self.critic_bf16 = bool(cfg.critic_bf16)
+        if self.critic_bf16 and not bf16_native():
+            warnings.warn("ppo.critic_bf16: this CPU has no native bfloat16 matrix products; the critic will be "
+                          "slower than in float32 (set ppo.critic_bf16 = false)", RuntimeWarning, stacklevel=2)
         with torch.no_grad():  # small initial actions: start near the residual base
             self.actor[-1].weight.mul_(0.01)
             self.actor[-1].bias.zero_()
@@ -89,10 +117,14 @@ class ActorCritic(nn.Module):
         return self.actor(self.obs_norm(obs))
 
     def value_normalized(self, obs: torch.Tensor, critic_obs: torch.Tensor | None = None) -> torch.Tensor:
-        """Critic output in units of the running return statistics (rl_games' normalize_value)."""
-        if self.critic_obs_norm is not None:
-            return self.critic(self.critic_obs_norm(critic_obs)).squeeze(-1)
-        return self.critic(self.obs_norm(obs)).squeeze(-1)
+        """Critic output in units of the running return statistics (rl_games' normalize_value); float32
+        (the hidden layers' products in bfloat16 when ``ppo.critic_bf16``)."""
+        x = self.critic_obs_norm(critic_obs) if self.critic_obs_norm is not None else self.obs_norm(obs)
+        if not (self.critic_bf16 and x.device.type == "cpu"):
+            return self.critic(x).squeeze(-1)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            h = self.critic[:-1](x)
+        return self.critic[-1](h.float()).squeeze(-1)  # the output layer in float32: no bf16 step in the value
 
     def denorm_value(self, v: torch.Tensor) -> torch.Tensor:
         return v * torch.sqrt(self.value_norm.var.float() + self.value_norm.eps) + self.value_norm.mean.float()
@@ -188,7 +220,7 @@ class PPO:
         self.train_model = ddp_model if ddp_model is not None else model
         self.cfg = cfg
         self.lr = cfg.lr
-        self.opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        self.opt = make_adam(model.parameters(), cfg.lr)
         self.storage = RolloutStorage(cfg.horizon, num_envs, obs_dim, act_dim, critic_obs_dim)
         self._deferred = False  # this rollout's values are left to compute_returns (act(..., value=False))
         self._pending: list = []  # its time-outs: (step, env ids, terminal obs, terminal critic obs)

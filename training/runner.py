@@ -30,7 +30,7 @@ from physhmr.sim import obs_spec, skeleton as sk
 
 from .config import TeacherConfig, load_config, parse_overrides
 from .imitation_env import ImitationEnv
-from .ppo import PPO, ActorCritic
+from .ppo import PPO, ActorCritic, load_adam_state
 from .reference import ReferenceBank
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -344,7 +344,7 @@ class TeacherRunner(RunnerBase):
         self.model.load_state_dict(ck["model"])
         with torch.no_grad():  # the exploration std is a fixed hyperparameter: the config's value governs a resumed run
             self.model.log_std.fill_(float(self.cfg.ppo.log_std))
-        self.ppo.opt.load_state_dict(ck["optim"])
+        load_adam_state(self.ppo.opt, ck["optim"])
         self.ppo.lr = ck.get("lr", self.ppo.lr)
         self.iteration, self.steps, self.wall = ck["iteration"], ck["steps"], ck["wall"]
         self.curriculum.stage, self.curriculum.iters_in_stage = ck["stage"], ck["iters_in_stage"]

@@ -33,7 +33,7 @@ import torch
 from physhmr.sim import obs_spec, skeleton as sk
 
 from .config import StudentConfig, load_config, parse_overrides
-from .ppo import PPO, ActorCritic
+from .ppo import PPO, ActorCritic, load_adam_state
 from .reference import ReferenceBank
 from .runner import RunnerBase, load_training_clips, max_rss_mb, resolve, rollout_columns
 from .student_env import StudentEnv, Teacher, student_targets
@@ -169,7 +169,7 @@ class StudentRunner(RunnerBase):
         ck = self._load_checkpoint_file()
         self.model.load_state_dict(ck["model"])
         if "optim" in ck:
-            self.ppo.opt.load_state_dict(ck["optim"])
+            load_adam_state(self.ppo.opt, ck["optim"])
         self.ppo.lr = ck.get("lr", self.ppo.lr)
         for g in self.ppo.opt.param_groups:
             g["lr"] = self.ppo.lr
@@ -180,7 +180,7 @@ class StudentRunner(RunnerBase):
             a = ck["amp"]
             self.amp.disc.load_state_dict(a["disc"])
             if "opt" in a:
-                self.amp.opt.load_state_dict(a["opt"])
+                load_adam_state(self.amp.opt, a["opt"])
             self.amp.gen.set_state(a["gen"])
         rng = ck["rng"]
         self.env.rng.bit_generator.state = rng["numpy_env"]
