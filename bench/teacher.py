@@ -49,7 +49,8 @@ def main(argv=None):
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         over = parse_overrides(args.set)
-        over.setdefault("env", {}).update({"num_envs": args.envs} if args.envs else {})
+        if args.envs:
+            over.setdefault("env", {})["num_envs"] = args.envs
         # full PPO updates from the first iteration (a fresh run's first ppo.critic_warmup_iters iterations
         # update only the critic: before session 11 they were most of what this benchmark timed)
         over.setdefault("ppo", {}).setdefault("critic_warmup_iters", 0)

@@ -106,9 +106,6 @@ class ActorCritic(nn.Module):
         self.critic = mlp(critic_obs_dim or obs_dim, cfg.critic_hidden, 1)
         self.register_buffer("log_std", torch.full((act_dim,), float(cfg.log_std)))
         self.critic_bf16 = bool(cfg.critic_bf16)
-        if self.critic_bf16 and not bf16_native():
-            warnings.warn("ppo.critic_bf16: this CPU has no native bfloat16 matrix products; the critic will be "
-                          "slower than in float32 (set ppo.critic_bf16 = false)", RuntimeWarning, stacklevel=2)
         with torch.no_grad():  # small initial actions: start near the residual base
             self.actor[-1].weight.mul_(0.01)
             self.actor[-1].bias.zero_()
@@ -221,6 +218,9 @@ class PPO:
         self.cfg = cfg
         self.lr = cfg.lr
         self.opt = make_adam(model.parameters(), cfg.lr)
+        if model.critic_bf16 and not bf16_native():  # here, not in ActorCritic: a policy loaded only to act never runs its critic
+            warnings.warn("ppo.critic_bf16: this CPU has no native bfloat16 matrix products; the critic will be "
+                          "slower than in float32 (set ppo.critic_bf16 = false)", RuntimeWarning, stacklevel=2)
         self.storage = RolloutStorage(cfg.horizon, num_envs, obs_dim, act_dim, critic_obs_dim)
         self._deferred = False  # this rollout's values are left to compute_returns (act(..., value=False))
         self._pending: list = []  # its time-outs: (step, env ids, terminal obs, terminal critic obs)
