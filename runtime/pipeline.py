@@ -52,7 +52,7 @@ from physhmr.runtime.sources import Frame, Source, SourceError
 from physhmr.runtime.stages import (BlazePoseStage, CameraStage, CameraStageConfig, KinState, NonFiniteOutput, Pose,
                                     ReferenceState, StudentPolicy, TeacherPolicy, as_kin_state, blend_pose,
                                     check_finite, estimator_kin_factory, extrapolate, find_bundles, fixed_camera,
-                                    kin_finite, standing_pose, student_fields)
+                                    balance_mode, kin_finite, reset_velocities, RootSpeed, standing_pose, student_fields)
 from physhmr.runtime.telemetry import LatencyStats, PlausibilityMeter
 from physhmr.sim import skeleton as sk
 from physhmr.sim.humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT
@@ -124,6 +124,16 @@ class PipelineConfig:
     """Ticks over which the reference (re-acquire) and the output (reset) are blended."""
     reset_lift: float = RESET_LIFT
     """Clearance (m) above the floor of the lowest keypoint site after a fall reset."""
+    reset_balance_speed: float = 0.4
+    """A fall reset while Kin's root moves slower than this (m/s, horizontally, over its last 0.33 s:
+    ``stages.RootSpeed``) tips the pose over its feet first (``sim.shadow.balanced_root``) and starts at
+    rest: Kin's small joint errors put a standing person's centre of mass 10-15 cm off their feet, and a
+    humanoid reset there topples.  Speed unknown (just acquired): only a standing stance is tipped.  0:
+    never (session 12, committed student, the harness's 16 gesture clips: 17 fall resets -> 5)."""
+    reset_velocity: float = 0.5
+    """Share of Kin's velocity (between its last two estimates, capped: ``stages.reset_velocities``) a
+    fall reset of a moving person (not tipped over the feet) starts with; 0: at rest (session 12, 16
+    walks: 14 -> 11 fall resets with the balance gate; on all 46 test walks 50 -> 45 alone)."""
     teleport_distance: float = 0.5
     """A person (re)acquired farther than this (m, horizontally) from the avatar: the avatar is
     reset to them (physics modes) instead of the teacher walking over."""
@@ -677,6 +687,7 @@ class Pipeline:
         self._found_ticks = 0
         self._kin: KinState | None = None
         self._kin_hist: list[tuple[float, Pose]] = []
+        self._kin_speed = RootSpeed()
         self._kin_obj = self.kin
         self._out_blend: tuple[np.ndarray, int] | None = None  # (pre-reset qpos, ticks left)
         self._tick_index = 0
@@ -731,6 +742,7 @@ class Pipeline:
                 self._kin = k
                 if k.valid:
                     self._kin_hist = (self._kin_hist + [(frame.timestamp, Pose(k.root_pos, k.root_quat, k.hinges))])[-2:]
+                    self._kin_speed.push(frame.timestamp, k.root_pos)
             except NonFiniteOutput as exc:
                 nan_skip = True
                 self._nan(str(exc))
@@ -902,17 +914,23 @@ class Pipeline:
             if diverged:
                 flags |= recmod.FLAG_DIVERGED
                 self.summary.diverged += 1
-            self._reset_to(nxt if not standing else standing_pose(cur), cur)
+            self._reset_to(nxt if not standing else standing_pose(cur), cur, moving=not standing)
             reset = True
         return t_pol, (tp() - t1) * 1e3, flags, mode_code, reset
 
-    def _reset_to(self, target: Pose, before: Pose, why: str = "fall/divergence") -> None:
-        """Teleport to ``target`` lifted clear of the floor; the output blends from ``before``."""
-        _, _, sites = self.fk(target.root_pos[None], target.root_quat[None], target.hinges[None])
-        pos = lifted_root(target.root_pos, float(sites[0, :, 2].min()), self.cfg.reset_lift)
+    def _reset_to(self, target: Pose, before: Pose, why: str = "fall/divergence", moving: bool = False) -> None:
+        """Teleport to ``target`` lifted clear of the floor; the output blends from ``before``.  ``moving``
+        (a fall while the person is tracked): with ``reset_velocity`` of Kin's velocity."""
+        speed = self._kin_speed.speed() if moving else None  # unknown when just (re)acquired
+        balance = balance_mode(speed, self.cfg.reset_balance_speed)
+        vel = {}
+        if moving and balance is False and len(self._kin_hist) == 2:  # moving: with a share of Kin's velocity
+            (ta, pa), (tb, pb) = self._kin_hist
+            vel = reset_velocities(pa, pb, tb - ta, self.cfg.reset_velocity)
+        pos = self.sim.place(target.root_pos, target.root_quat, target.hinges, lift=self.cfg.reset_lift,
+                             balance=balance, **vel)
         lift = float(pos[2] - target.root_pos[2])
-        hinges = np.clip(target.hinges, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
-        self.sim.reset_pose(pos, target.root_quat, hinges)
+        hinges = self.sim.hinge_pos[0].copy()
         self._targets = hinges.copy()
         self._out_blend = (np.concatenate([before.root_pos, before.root_quat, before.hinges]), self.cfg.blend_ticks)
         self.summary.resets += 1

@@ -292,6 +292,69 @@ def extrapolate(prev: Pose, cur: Pose, ratio: float) -> Pose:
                 np.clip(h, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]))
 
 
+RESET_MAX_LINVEL = 3.0
+"""m/s: the root speed a fall reset starts with is capped here (a walk is ~1.4, a run ~3.5)."""
+RESET_MAX_ANGVEL = 6.0
+"""rad/s: the root's angular speed cap at a reset."""
+RESET_MAX_HINGE_VEL = 10.0
+"""rad/s: each hinge's speed cap at a reset (Kin's per-frame hinge noise over 33 ms is large)."""
+
+
+class RootSpeed:
+    """Horizontal root speed (m/s) over the estimates of the last ``window_s`` seconds (net displacement over
+    their span: a standing person's jitter cancels, a walker's 1 m/s does not); ``None`` until two estimates
+    at least ``min_span_s`` apart are in.  Fed with Kin's valid estimates by the runtime and the quality
+    harness alike (the fall reset's balance gate)."""
+
+    def __init__(self, window_s: float = 0.33, min_span_s: float = 0.05):
+        self.window_s, self.min_span_s = float(window_s), float(min_span_s)
+        self._t: list[float] = []
+        self._xy: list[np.ndarray] = []
+
+    def push(self, t: float, root_pos) -> None:
+        if self._t and t <= self._t[-1]:
+            return
+        self._t.append(float(t))
+        self._xy.append(np.asarray(root_pos, np.float64)[:2].copy())
+        while self._t[-1] - self._t[0] > self.window_s:
+            self._t.pop(0)
+            self._xy.pop(0)
+
+    def speed(self) -> float | None:
+        if len(self._t) < 2 or self._t[-1] - self._t[0] < self.min_span_s:
+            return None
+        return float(np.linalg.norm(self._xy[-1] - self._xy[0])) / (self._t[-1] - self._t[0])
+
+
+def balance_mode(speed: float | None, gate: float) -> bool | str:
+    """The ``balance`` of ``ShadowSim.place`` for a fall reset: tip the pose over its feet when Kin's root
+    is slower than ``gate`` (m/s); speed unknown (just acquired): only a standing stance; ``gate`` 0: never."""
+    if gate <= 0.0:
+        return False
+    if speed is None:
+        return "stance"
+    return speed < gate
+
+
+def reset_velocities(prev: Pose, cur: Pose, span: float, share: float) -> dict[str, np.ndarray]:
+    """``share`` of the finite-difference velocities from ``prev`` to ``cur`` (``span`` s apart), capped
+    (``RESET_MAX_*``), as the velocity keywords of ``ShadowSim.reset_pose``: a fall reset starts inside the
+    person's motion rather than at rest (root linear and angular velocity in the world frame)."""
+    if share <= 0.0 or span <= 0.0:
+        z = np.zeros(3)
+        return {"root_linvel": z, "root_angvel": z.copy(), "hinge_vel": np.zeros(sk.NUM_HINGES)}
+
+    def cap(v: np.ndarray, m: float) -> np.ndarray:
+        n = float(np.linalg.norm(v))
+        return v * (m / n) if n > m else v
+
+    lin = cap(share * (np.asarray(cur.root_pos) - prev.root_pos) / span, RESET_MAX_LINVEL)
+    dq = rot.quat_mul(np.asarray(cur.root_quat), rot.quat_conj(np.asarray(prev.root_quat)))
+    ang = cap(share * rot.quat_to_axis_angle(dq) / span, RESET_MAX_ANGVEL)
+    hv = np.clip(share * (np.asarray(cur.hinges) - prev.hinges) / span, -RESET_MAX_HINGE_VEL, RESET_MAX_HINGE_VEL)
+    return {"root_linvel": lin, "root_angvel": ang, "hinge_vel": hv}
+
+
 class ReferenceState:
     """FK of two consecutive reference poses -> the BodyState (at the second) a teacher reads."""
 

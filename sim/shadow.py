@@ -243,6 +243,65 @@ def lifted_root(root_pos: np.ndarray, site_z_min: np.ndarray | float, lift: floa
     return root_pos
 
 
+BALANCE_MAX_ANGLE = 0.35
+"""rad: the most a fall reset's pose is tipped to bring its centre of mass over the feet (20 degrees)."""
+SUPPORT_BAND = 0.05
+"""m: a foot whose lowest point is within this of the lowest foot's counts as support."""
+STANCE_WIDTH = 0.35
+"""m: ``balanced_root(require_stance=True)`` tips only a pose on both feet with its ankles closer than this
+(horizontally): a standing stance, not a stride."""
+_FOOT_BODIES = (("L_Ankle", "L_Toe"), ("R_Ankle", "R_Toe"))
+_scratch: dict[int, mujoco.MjData] = {}
+
+
+def balanced_root(model: mujoco.MjModel, root_pos, root_quat, hinges, max_angle: float = BALANCE_MAX_ANGLE,
+                  iterations: int = 2, require_stance: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Root position and rotation of the pose (``hinges`` kept) tipped about its support so that its centre
+    of mass sits over the support: the mean of the ankle and toe bodies of the feet within
+    :data:`SUPPORT_BAND` of the lowest one.  A pose estimate's small joint errors put a standing person's
+    centre of mass 10-15 cm off their feet; reset there at rest, the humanoid topples before a policy can
+    catch it.  The tip is at most ``max_angle`` in all; poses whose centre of mass is less than 0.2 m
+    above the support (lying, sitting on the floor) are returned unchanged, and with ``require_stance``
+    (the caller does not know whether the person moves) so are poses not standing on both feet within
+    :data:`STANCE_WIDTH` (a stride is left to fall into its next step)."""
+    from .rotations import axis_angle_to_quat, quat_mul, quat_rotate
+
+    data = _scratch.get(id(model))
+    if data is None:
+        data = _scratch[id(model)] = mujoco.MjData(model)
+    pos = np.array(root_pos, np.float64)
+    quat = normalize(np.array(root_quat, np.float64))
+    h = np.asarray(hinges, np.float64)
+    root = model.body(sk.BODY_NAMES[0]).id
+    feet = [[model.body(n).id for n in side] for side in _FOOT_BODIES]
+    budget = float(max_angle)
+    for _ in range(iterations):
+        data.qpos[ROOT_POS] = pos
+        data.qpos[ROOT_QUAT] = quat
+        data.qpos[HINGE_QPOS] = h
+        mujoco.mj_kinematics(model, data)
+        mujoco.mj_comPos(model, data)
+        com = data.subtree_com[root].copy()
+        low = np.array([data.xpos[ids, 2].min() for ids in feet])
+        support = [ids for ids, z in zip(feet, low) if z <= low.min() + SUPPORT_BAND]
+        if require_stance and (len(support) < 2 or
+                               np.hypot(*(data.xpos[feet[0][0], :2] - data.xpos[feet[1][0], :2])) > STANCE_WIDTH):
+            break
+        pivot = data.xpos[np.concatenate(support)].mean(0)
+        pivot[2] = low.min()
+        r = com - pivot
+        off = float(np.hypot(r[0], r[1]))
+        if r[2] < 0.2 or off < 1e-4 or budget <= 0.0:
+            break
+        angle = min(float(np.arctan2(off, r[2])), budget)
+        budget -= angle
+        axis = np.array([r[1], -r[0], 0.0]) / off  # r x z: turns r toward the vertical
+        q = axis_angle_to_quat(axis * angle)
+        pos = pivot + quat_rotate(q, pos - pivot)
+        quat = normalize(quat_mul(q, quat))
+    return pos, quat
+
+
 def pd_targets_for_trajectory(hinges: np.ndarray, fps: float, lead: int = 1) -> np.ndarray:
     """PD targets that make the position actuators track a hinge trajectory (T, 69).
 
@@ -267,6 +326,20 @@ class ShadowSim(VecShadowSim):
 
     def reset_pose(self, root_pos, root_quat, hinges, root_linvel=None, root_angvel=None, hinge_vel=None) -> None:
         self.reset(None, root_pos, root_quat, hinges, root_linvel, root_angvel, hinge_vel)
+
+    def place(self, root_pos, root_quat, hinges, lift: float = RESET_LIFT, balance: bool | str = False,
+              **velocities) -> np.ndarray:
+        """The fall reset: the pose (hinges clipped to their limits), tipped over its feet first when
+        ``balance`` (:func:`balanced_root`; ``"stance"``: only a standing stance, ``require_stance``), lifted clear of the floor (:func:`lifted_root`), with the
+        ``velocities`` of :meth:`reset_pose` (default at rest).  Returns the root position used."""
+        hinges = np.clip(np.asarray(hinges, np.float64), sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
+        pos, quat = np.asarray(root_pos, np.float64), np.asarray(root_quat, np.float64)
+        if balance:
+            pos, quat = balanced_root(self.model, pos, quat, hinges, require_stance=balance == "stance")
+        self.reset_pose(pos, quat, hinges)
+        pos = lifted_root(pos, float(self.site_pos[0][:, 2].min()), lift)
+        self.reset_pose(pos, quat, hinges, **velocities)
+        return pos
 
     def step1(self, targets: np.ndarray) -> bool:
         return bool(self.step(np.asarray(targets, np.float64)[None])[0])

@@ -259,3 +259,43 @@ def test_fall_detection():
     lying = quat_from_axis("y", np.pi / 2)  # pitched forward 90°: lying on the floor
     v.reset(None, [[0, 0, sk.standing_height()], [0, 0, 0.15]], [[1, 0, 0, 0], lying], np.zeros((2, 69)))
     assert v.fallen().tolist() == [False, True]
+
+
+def _com_over_feet(model, pos, quat, hinges):
+    d = mujoco.MjData(model)
+    d.qpos[:3], d.qpos[3:7], d.qpos[7:] = pos, quat, hinges
+    mujoco.mj_kinematics(model, d)
+    mujoco.mj_comPos(model, d)
+    feet = [model.body(n).id for n in ("L_Ankle", "L_Toe", "R_Ankle", "R_Toe")]
+    return d.subtree_com[model.body("Pelvis").id][:2] - d.xpos[feet].mean(0)[:2]
+
+
+def test_balanced_root_tips_a_leaning_pose_over_its_feet_and_stands(model):
+    from physhmr.sim.rotations import quat_from_axis
+    from physhmr.sim.shadow import BALANCE_MAX_ANGLE, balanced_root
+
+    h = np.zeros(sk.NUM_HINGES)
+    up = np.array([0.0, 0.0, sk.standing_height()])
+    lean = quat_mul(quat_from_axis("z", np.array(0.7)), quat_from_axis("y", np.array(0.15)))  # 8.6 deg, any heading
+    assert np.linalg.norm(_com_over_feet(model, up, lean, h)) > 0.1
+    pos, quat = balanced_root(model, up, lean, h)
+    assert np.linalg.norm(_com_over_feet(model, pos, quat, h)) < 2e-3
+    # already balanced: unchanged; the tip is capped; a pose lying on the floor is left alone
+    pos2, quat2 = balanced_root(model, pos, quat, h)
+    np.testing.assert_allclose(pos2, pos, atol=1e-3)
+    far = quat_from_axis("y", np.array(0.8))
+    _, q3 = balanced_root(model, up, far, h)
+    tip = 2 * np.arccos(np.clip(abs(quat_mul(q3, far * [1, -1, -1, -1])[0]), 0, 1))
+    assert tip == pytest.approx(BALANCE_MAX_ANGLE, abs=1e-6)
+    lying = quat_from_axis("y", np.array(np.pi / 2))
+    p4, q4 = balanced_root(model, [0.0, 0.0, 0.15], lying, h)
+    np.testing.assert_allclose(q4, lying) and np.testing.assert_allclose(p4, [0.0, 0.0, 0.15])
+    # reset there (ShadowSim.place) and held by its PD targets, the leaning pose topples; balanced, it stands
+    heads = {}
+    for balance in (False, True):
+        sim = ShadowSim(model=model)
+        sim.place(up, lean, h, balance=balance)
+        for _ in range(60):
+            sim.step1(h)
+        heads[balance] = float(sim.body_pos[0, sk.BODY_INDEX["Head"], 2])
+    assert heads[True] > 1.4 > heads[False]

@@ -96,6 +96,94 @@ def test_fall_resets_to_kin_pose_and_blends_output(tmp_path, wave):
     np.testing.assert_allclose(p.sim.hinge_pos[0], np.clip(wave.hinges[5], sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]))
 
 
+def test_reset_velocities_are_capped_finite_differences():
+    from physhmr.runtime.stages import RESET_MAX_HINGE_VEL, RESET_MAX_LINVEL, Pose, reset_velocities
+    from physhmr.sim import rotations as rot
+
+    h0 = np.zeros(sk.NUM_HINGES)
+    h1 = h0.copy()
+    h1[0], h1[1] = 0.02, 1.0  # 0.4 rad/s, and 20 rad/s (capped)
+    a = Pose(np.array([0.0, 0.0, 0.9]), np.array([1.0, 0.0, 0.0, 0.0]), h0)
+    b = Pose(np.array([0.05, 0.0, 0.9]), rot.quat_from_axis("z", np.array(0.1)), h1)
+    v = reset_velocities(a, b, 0.05, 0.5)
+    np.testing.assert_allclose(v["root_linvel"], [0.5, 0.0, 0.0], atol=1e-12)  # half of 1 m/s
+    np.testing.assert_allclose(v["root_angvel"], [0.0, 0.0, 1.0], atol=1e-9)  # half of 2 rad/s about z
+    assert v["hinge_vel"][0] == pytest.approx(0.2) and v["hinge_vel"][1] == RESET_MAX_HINGE_VEL
+    fast = Pose(np.array([1.0, 0.0, 0.9]), a.root_quat, h0)  # 20 m/s: capped, direction kept
+    np.testing.assert_allclose(reset_velocities(a, fast, 0.05, 1.0)["root_linvel"], [RESET_MAX_LINVEL, 0, 0])
+    for share, span in ((0.0, 0.05), (1.0, 0.0)):
+        z = reset_velocities(a, b, span, share)
+        assert not any(np.any(x) for x in z.values())
+
+
+def test_fall_reset_starts_with_a_share_of_kins_velocity(wave, teacher0):
+    from physhmr.runtime.stages import Pose
+
+    dt = 1.0 / 30.0
+    pa = Pose(wave.root_pos[4], wave.root_quat[4], wave.hinges[4])
+    pb = Pose(wave.root_pos[4] + [0.03, 0.0, 0.0], wave.root_quat[5], wave.hinges[5])  # + 0.9 m/s forward
+    for share, moving in ((1.0, True), (1.0, False), (0.0, True)):
+        opened, _ = synthetic(wave)
+        p = Pipeline(opened, PipelineConfig(mode="track", teacher=str(teacher0), progress=False,
+                                            reset_velocity=share, reset_balance_speed=0.0))
+        p._init_state()
+        p.summary = type("S", (), {"resets": 0})()
+        p._kin_hist = [(4 * dt, pa), (5 * dt, pb)]
+        p._reset_to(pb, p._current_pose(), moving=moving)
+        vx = float(p.sim.qvel[0, 0])
+        want = share * float(pb.root_pos[0] - pa.root_pos[0]) / dt if moving else 0.0
+        assert vx == pytest.approx(want, abs=1e-9), (share, moving)
+        if moving and share:
+            hv = p.sim.hinge_vel[0]
+            assert np.abs(hv).max() > 0 and np.abs(hv).max() <= 10.0
+
+
+def test_fall_reset_is_tipped_over_the_feet_only_when_kin_stands(wave, teacher0):
+    import mujoco
+
+    from physhmr.runtime.stages import Pose, RootSpeed
+    from physhmr.sim.rotations import quat_from_axis
+
+    lean = Pose(np.array([0.0, 0.0, sk.standing_height()]), quat_from_axis("y", np.array(0.15)),
+                np.zeros(sk.NUM_HINGES))
+
+    def com_off(sim):
+        m, d = sim.model, sim.get_data(0)
+        mujoco.mj_comPos(m, d)
+        feet = [m.body(n).id for n in ("L_Ankle", "L_Toe", "R_Ankle", "R_Toe")]
+        return float(np.linalg.norm(d.subtree_com[m.body("Pelvis").id][:2] - d.xpos[feet].mean(0)[:2]))
+
+    offs = {}
+    for gate, speed in ((0.0, 0.0), (0.4, 0.0), (0.4, 1.0)):
+        opened, _ = synthetic(wave)
+        p = Pipeline(opened, PipelineConfig(mode="track", teacher=str(teacher0), progress=False,
+                                            reset_balance_speed=gate, reset_velocity=0.5))
+        p._init_state()
+        p.summary = type("S", (), {"resets": 0})()
+        p._kin_speed = RootSpeed()
+        for i in range(8):  # Kin's root standing still, or walking at 1 m/s
+            p._kin_speed.push(i / 30.0, [speed * i / 30.0, 0.0, 0.9])
+        moved = Pose(lean.root_pos + [speed / 30.0, 0.0, 0.0], lean.root_quat, lean.hinges)
+        p._kin_hist = [(6 / 30.0, lean), (7 / 30.0, moved)]
+        p._reset_to(moved, p._current_pose(), moving=True)
+        offs[(gate, speed)] = com_off(p.sim)
+        # a walker's reset keeps half of Kin's velocity; one tipped over its feet starts at rest
+        assert float(p.sim.qvel[0, 0]) == pytest.approx(0.5 * speed if (gate, speed) != (0.4, 0.0) else 0.0)
+    assert offs[(0.4, 0.0)] < 0.01  # standing: balanced
+    assert offs[(0.0, 0.0)] > 0.1 and offs[(0.4, 1.0)] > 0.1  # gate off, or a walker: Kin's pose as it is
+    s = RootSpeed(window_s=0.33)
+    assert s.speed() is None
+    for i in range(30):  # a walker at 1 m/s
+        s.push(i / 30.0, [i / 30.0, 0.0, 0.9])
+    assert s.speed() == pytest.approx(1.0)
+    s.push(0.5, [5.0, 0.0, 0.9])  # out of order: ignored
+    assert s.speed() == pytest.approx(1.0)
+    still = RootSpeed()
+    for i in range(30):  # standing, +-2 cm of jitter (1.2 m/s frame to frame): well under the gate
+        still.push(i / 30.0, [0.02 * (-1) ** i, 0.0, 0.9])
+    assert still.speed() < 0.15
+
+
 def test_nan_policy_output_skips_ticks_and_holds(tmp_path, wave, caplog):
     bundle = make_teacher_bundle(tmp_path / "nan", bias=np.nan)
     opened, _ = synthetic(wave)

@@ -375,3 +375,31 @@ def test_evaluate_full_clips_and_report(bank, tmp_path):
     assert [r.frames for r in rest] == [30] and all(r.success for r in rest)  # (45 - 30 frames: under 1 s)
     assert [r.frames for r in evaluate(bank, zero, cfg, progress=False, rest_at=0.5)] == [45, 30]
     assert [r.frames for r in evaluate(bank, zero, cfg, progress=False, rest_at=0.6)] == [42]  # 45 - 18 < 30
+
+
+def test_slow_rest_starts_are_tipped_over_their_feet(bank):
+    import mujoco
+
+    from physhmr.sim.shadow import RESET_LIFT, SITE_SOLE, SUPPORT_BAND
+
+    def com_offsets(env):  # centre of mass to the mean of the feet on the floor (a lifted foot is no support)
+        m, out = env.sim.model, []
+        sides = [[m.body(n).id for n in side] for side in (("L_Ankle", "L_Toe"), ("R_Ankle", "R_Toe"))]
+        for i in range(env.n):
+            d = env.sim.get_data(i)
+            mujoco.mj_comPos(m, d)
+            low = [d.xpos[ids, 2].min() for ids in sides]
+            feet = [j for ids, z in zip(sides, low) if z <= min(low) + SUPPORT_BAND for j in ids]
+            out.append(np.linalg.norm(d.subtree_com[m.body("Pelvis").id][:2] - d.xpos[feet].mean(0)[:2]))
+        return np.array(out)
+
+    cfg = _cfg("/tmp/unused")
+    cfg.env.rest_start, cfg.env.rest_noise = 1.0, 0.1  # Kin-like hinge errors: off balance
+    offs = {}
+    for gate in (0.0, 0.5):  # the standing waves' root is still: below a 0.5 m/s gate
+        cfg.env.rest_balance_speed = gate
+        env = ImitationEnv(bank, cfg.env, cfg.reward, seed=3)
+        env.reset()
+        offs[gate] = com_offsets(env)
+        assert env.at_rest.all() and (env.sim.site_pos[:, :, 2].min(-1) >= RESET_LIFT + SITE_SOLE - 1e-6).all()
+    assert offs[0.5].max() < 0.01 < offs[0.0].mean()

@@ -58,24 +58,44 @@ def kin_ticks(ctx, stream) -> list:
 
 
 class _Sim:
-    """A ShadowSim that starts at and falls back to Kin poses (the runtime's reset)."""
+    """A ShadowSim that starts at and falls back to Kin poses (the runtime's reset, with
+    ``reset_velocity``: that share of Kin's velocity between its last two distinct estimates,
+    ``runtime.stages.reset_velocities``; tipped over its feet when Kin's root is slower than
+    ``balance_speed``, ``sim.shadow.balanced_root``)."""
 
-    def __init__(self):
+    def __init__(self, reset_velocity: float = 0.0, balance_speed: float = 0.0):
+        from physhmr.runtime.stages import RootSpeed
         from physhmr.sim.shadow import ShadowSim
 
         self.sim = ShadowSim()
         self.resets = 0
+        self.reset_velocity = reset_velocity
+        self.balance_speed = balance_speed
+        self._hist: list = []  # the last two Kin frames with distinct timestamps (the runtime's _kin_hist)
+        self._speed = RootSpeed()
 
-    def reset_to(self, k) -> None:
-        from physhmr.sim.shadow import lifted_root
+    def _see(self, k) -> None:
+        if not self._hist or k.timestamp != self._hist[-1].timestamp:
+            self._hist = (self._hist + [k])[-2:]
+            self._speed.push(k.timestamp, k.root_pos)
 
-        pos = lifted_root(k.root_pos, float(np.asarray(k.site_pos)[:, 2].min()))
-        self.sim.reset_pose(pos, k.root_quat, np.clip(k.hinges, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]))
+    def reset_to(self, k, moving: bool = False) -> None:
+        from physhmr.runtime.stages import balance_mode, reset_velocities
+
+        self._see(k)
+        speed = self._speed.speed() if moving else None  # unknown at the clip's first start
+        balance = balance_mode(speed, self.balance_speed)
+        vel = {}
+        if moving and balance is False and len(self._hist) == 2:  # moving: with a share of Kin's velocity
+            a, b = self._hist
+            vel = reset_velocities(a, b, b.timestamp - a.timestamp, self.reset_velocity)
+        self.sim.place(k.root_pos, k.root_quat, k.hinges, balance=balance, **vel)
 
     def step(self, targets, k) -> np.ndarray:
+        self._see(k)
         diverged = self.sim.step1(targets)
         if diverged or bool(self.sim.fallen()[0]):
-            self.reset_to(k)
+            self.reset_to(k, moving=True)
             self.resets += 1
         return self.sim.body_pos[0].copy()
 
@@ -90,7 +110,7 @@ def track_method(ctx, teacher: str | Path | None = None) -> Callable:
 
     def run(stream) -> np.ndarray:
         ks = kin_ticks(ctx, stream)
-        s = _Sim()
+        s = _Sim(getattr(ctx, "reset_velocity", 0.0), getattr(ctx, "reset_balance_speed", 0.0))
         s.reset_to(ks[0])
         out = np.empty((len(ks), sk.NUM_BODIES, 3))
         prev = Pose(ks[0].root_pos, ks[0].root_quat, ks[0].hinges)
@@ -134,7 +154,7 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
             else:
                 px, conf, root = other.ray_px, other.ray_conf, other.root_estimate
         feat = np.zeros_like(so.feature) if variant == "nofeat" else so.feature
-        s = _Sim()
+        s = _Sim(getattr(ctx, "reset_velocity", 0.0), getattr(ctx, "reset_balance_speed", 0.0))
         s.reset_to(ks[0])
         out = np.empty((len(ks), sk.NUM_BODIES, 3))
         for t, k in enumerate(ks):
@@ -176,7 +196,8 @@ def recording_metrics(path: str | Path) -> dict:
 
 
 def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: str | Path | None = None,
-                student: str | Path | None = None, max_frames: int = 0) -> list[dict]:
+                student: str | Path | None = None, max_frames: int = 0,
+                reset_velocity: float | None = None, reset_balance_speed: float | None = None) -> list[dict]:
     """``video`` through the whole runtime once per mode (BlazePose runs once: the kinematic run's
     recording is replayed for the others); per mode the fall resets and :func:`recording_metrics`."""
     from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
@@ -190,6 +211,10 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
                              max_frames=max_frames,
                              policy=str(student) if (student and mode == "v2a") else None,
                              teacher=str(teacher) if teacher else None)
+        if reset_velocity is not None:
+            cfg.reset_velocity = reset_velocity
+        if reset_balance_speed is not None:
+            cfg.reset_balance_speed = reset_balance_speed
         src = open_source(str(first or video), cfg)
         s = Pipeline(src, cfg).run()
         if first is None:

@@ -55,6 +55,10 @@ class Context:
     """Teacher bundle of the ``track`` row (default policies/teacher)."""
     student_path: Path | None = None
     """Student bundle of the ``v2a`` rows (default policies/default)."""
+    reset_balance_speed: float = 0.0
+    """Physics rows: resets below this Kin root speed (m/s) tipped over the feet (the runtime's ``reset_balance_speed``)."""
+    reset_velocity: float = 0.0
+    """Physics rows: share of Kin's velocity a fall reset starts with (the runtime's ``reset_velocity``)."""
 
 
 def _pose_frames(stream, t: int) -> SimpleNamespace:
@@ -328,18 +332,28 @@ def _shared() -> Path:
 
 def _run_cli(args) -> int:
     from physhmr.runtime.kin import KinConfig, default_config
+    from physhmr.runtime.pipeline import PipelineConfig
+
+    if args.reset_velocity is None:
+        args.reset_velocity = PipelineConfig().reset_velocity
+    if args.reset_balance_speed is None:
+        args.reset_balance_speed = PipelineConfig().reset_balance_speed
+    if not 0.0 <= args.reset_velocity <= 1.5:
+        raise SystemExit(f"--reset-velocity {args.reset_velocity}: expected a share in [0, 1.5]")
 
     kin_cfg = KinConfig.from_toml(args.kin_config) if args.kin_config else default_config()
     enc = Path(args.encoder) if args.encoder else DEFAULT_ENCODER
     ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg,
-                  Path(args.teacher) if args.teacher else None, Path(args.student) if args.student else None)
+                  Path(args.teacher) if args.teacher else None, Path(args.student) if args.student else None,
+                  args.reset_balance_speed, args.reset_velocity)
     out = Path(args.out)
     if args.video and args.video_modes:
         from .bench_policies import video_modes
         video = Path(args.video)
         if not video.is_file():
             raise SystemExit(f"video not found: {video}")
-        rows = video_modes(video, out, [m for m in args.video_modes.split(",") if m], args.teacher, args.student)
+        rows = video_modes(video, out, [m for m in args.video_modes.split(",") if m], args.teacher, args.student,
+                           reset_velocity=args.reset_velocity, reset_balance_speed=args.reset_balance_speed)
         cols = ["ticks", "resets", "reprojection_px", "fs", "hv", "penetration", "jitter"]
         lines = [f"# {video.name} through the whole pipeline, per mode (no ground truth)", "",
                  "| mode | " + " | ".join(cols) + " |", "|" + "---|" * (1 + len(cols))]
@@ -405,6 +419,12 @@ def register(sub) -> None:
     q.add_argument("--video-modes", default=None, help="real-video mode through the whole pipeline, once per mode "
                    "(e.g. kinematic,track,v2a): fall resets, FS/HV/penetration, reprojection of the avatar's sites")
     q.add_argument("--hfov", type=float, default=60.0, help="real-video mode: guessed horizontal FOV")
+    q.add_argument("--reset-balance-speed", type=float, default=None,
+                   help="physics rows: resets while Kin's root is slower than this (m/s) are tipped over the feet "
+                        "(default: the runtime's, PipelineConfig.reset_balance_speed; 0: never, 100: always)")
+    q.add_argument("--reset-velocity", type=float, default=None,
+                   help="physics rows: share of Kin's velocity a fall reset starts with (default: the runtime's, "
+                        "PipelineConfig.reset_velocity)")
     q.add_argument("--out", default="runs/bench_quality")
     q.set_defaults(func=_run_cli)
 

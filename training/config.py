@@ -89,6 +89,10 @@ class EnvConfig:
     rest_root_noise: float = 0.0
     """Std (m) of Gaussian horizontal errors on the root position of a rest start (Kin's root is 0.1-0.25
     m off the reference's)."""
+    rest_balance_speed: float = 0.0
+    """Rest starts whose reference root moves slower than this (m/s, horizontally) are tipped over their
+    feet after the noise (``sim.shadow.balanced_root``), as the runtime's fall reset does below its
+    ``reset_balance_speed`` (0: never)."""
     ref_noise_share: float = 0.0
     """Share of episodes whose reference the policy sees through Kin-like errors (the reward and the
     termination keep the clean reference): what Track's teacher meets in the runtime, where it falls 37

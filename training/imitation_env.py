@@ -136,7 +136,10 @@ class ImitationEnv:
             vel = {}
             if self.cfg.rest_velocity > 0 and len(rest):  # a share u of the reference's velocities
                 vel = reference_velocities(self.bank, g[mask], self.rng.random(len(rest)) * self.cfg.rest_velocity)
-            self.start_at_rest(rest, *self._rest_perturbation(rest), **vel)
+            bal = None
+            if self.cfg.rest_balance_speed > 0 and len(rest):
+                bal = np.hypot(*self.bank.body_vel[g[mask], 0, :2].T) < self.cfg.rest_balance_speed
+            self.start_at_rest(rest, *self._rest_perturbation(rest), balance=bal, **vel)
             self.rest_starts += len(rest)
 
     def _rest_perturbation(self, ids: np.ndarray):
@@ -152,12 +155,14 @@ class ImitationEnv:
             pos[:, :2] += self.rng.normal(0.0, self.cfg.rest_root_noise, (len(ids), 2))
         return pos, quat, hinges
 
-    def start_at_rest(self, ids: np.ndarray, root_pos=None, root_quat=None, hinges=None, **velocities) -> None:
+    def start_at_rest(self, ids: np.ndarray, root_pos=None, root_quat=None, hinges=None,
+                      balance: np.ndarray | None = None, **velocities) -> None:
         """Put ``ids`` at rest (or at the ``velocities`` given: ``root_linvel``, ``root_angvel``,
         ``hinge_vel`` as for ``VecShadowSim.reset``), lifted clear of the floor like a fall reset, in their
-        current pose or the one given (the student's runtime-style resets); the distance termination waits
+        current pose or the one given (the student's runtime-style resets), those where ``balance`` (per id)
+        tipped over their feet first (``sim.shadow.balanced_root``); the distance termination waits
         ``env.rest_grace_steps``."""
-        from physhmr.sim.shadow import lifted_root
+        from physhmr.sim.shadow import balanced_root, lifted_root
 
         ids = np.asarray(ids, np.int64)
         if len(ids) == 0:
@@ -165,6 +170,10 @@ class ImitationEnv:
         pos = self.sim.root_pos[ids] if root_pos is None else np.asarray(root_pos, np.float64)
         quat = self.sim.root_quat[ids] if root_quat is None else np.asarray(root_quat, np.float64)
         hinges = self.sim.hinge_pos[ids] if hinges is None else np.asarray(hinges, np.float64)
+        if balance is not None and np.any(balance):
+            pos, quat = pos.copy(), quat.copy()
+            for j in np.nonzero(balance)[0]:
+                pos[j], quat[j] = balanced_root(self.sim.model, pos[j], quat[j], hinges[j])
         self.sim.reset(ids, pos, quat, hinges)
         self.sim.reset(ids, lifted_root(pos, self.sim.site_pos[ids][:, :, 2].min(-1)), quat, hinges, **velocities)
         self.grace[ids] = self.cfg.rest_grace_steps
