@@ -52,14 +52,14 @@ from physhmr.runtime.sources import Frame, Source, SourceError
 from physhmr.runtime.stages import (BlazePoseStage, CameraStage, CameraStageConfig, KinState, NonFiniteOutput, Pose,
                                     ReferenceState, StudentPolicy, TeacherPolicy, as_kin_state, blend_pose,
                                     check_finite, estimator_kin_factory, extrapolate, find_bundles, fixed_camera,
-                                    balance_mode, kin_finite, reset_velocities, RootSpeed, standing_pose, student_fields)
+                                    kin_finite, reset_plan, RootSpeed, standing_pose, student_fields)
 from physhmr.runtime.telemetry import LatencyStats, PlausibilityMeter
 from physhmr.sim import skeleton as sk
 from physhmr.sim.humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT
 from physhmr.sim.motion import Kinematics
 from physhmr.sim.observations import BodyState
 from physhmr.sim.physics_spec import PHYSICS_SPEC
-from physhmr.sim.shadow import RESET_LIFT, lifted_root
+from physhmr.sim.shadow import RESET_LIFT
 from physhmr.sim.tomlconfig import merge_into, read_toml
 
 log = logging.getLogger("physhmr.runtime")
@@ -920,18 +920,17 @@ class Pipeline:
 
     def _reset_to(self, target: Pose, before: Pose, why: str = "fall/divergence", moving: bool = False) -> None:
         """Teleport to ``target`` lifted clear of the floor; the output blends from ``before``.  ``moving``
-        (a fall while the person is tracked): with ``reset_velocity`` of Kin's velocity."""
-        speed = self._kin_speed.speed() if moving else None  # unknown when just (re)acquired
-        balance = balance_mode(speed, self.cfg.reset_balance_speed)
-        vel = {}
-        if moving and balance is False and len(self._kin_hist) == 2:  # moving: with a share of Kin's velocity
+        (a fall while the person is tracked) or not, ``stages.reset_plan`` decides whether the pose is first
+        tipped over its feet or keeps ``reset_velocity`` of Kin's velocity."""
+        last_two = None
+        if len(self._kin_hist) == 2:
             (ta, pa), (tb, pb) = self._kin_hist
-            vel = reset_velocities(pa, pb, tb - ta, self.cfg.reset_velocity)
-        pos = self.sim.place(target.root_pos, target.root_quat, target.hinges, lift=self.cfg.reset_lift,
-                             balance=balance, **vel)
+            last_two = (pa, pb, tb - ta)
+        plan = reset_plan(moving, self._kin_speed.speed(), last_two, self.cfg.reset_balance_speed,
+                          self.cfg.reset_velocity)
+        pos = self.sim.place(target.root_pos, target.root_quat, target.hinges, lift=self.cfg.reset_lift, **plan)
         lift = float(pos[2] - target.root_pos[2])
-        hinges = self.sim.hinge_pos[0].copy()
-        self._targets = hinges.copy()
+        self._targets = self.sim.hinge_pos[0]
         self._out_blend = (np.concatenate([before.root_pos, before.root_quat, before.hinges]), self.cfg.blend_ticks)
         self.summary.resets += 1
         self.meter.reset()

@@ -326,14 +326,24 @@ class RootSpeed:
         return float(np.linalg.norm(self._xy[-1] - self._xy[0])) / (self._t[-1] - self._t[0])
 
 
-def balance_mode(speed: float | None, gate: float) -> bool | str:
-    """The ``balance`` of ``ShadowSim.place`` for a fall reset: tip the pose over its feet when Kin's root
-    is slower than ``gate`` (m/s); speed unknown (just acquired): only a standing stance; ``gate`` 0: never."""
-    if gate <= 0.0:
-        return False
-    if speed is None:
-        return "stance"
-    return speed < gate
+def reset_plan(moving: bool, speed: float | None, last_two: tuple[Pose, Pose, float] | None,
+               balance_speed: float, velocity_share: float) -> dict:
+    """The keywords of ``ShadowSim.place`` for a fall reset, for the runtime and the quality harness alike.
+    ``moving``: a fall while the person is tracked (else: just (re)acquired, speed unknown); ``speed``: Kin's
+    root speed (:class:`RootSpeed`); ``last_two``: Kin's last two estimates and their span (s), or None.
+    Kin slower than ``balance_speed`` (m/s; 0: never): ``balance`` (tipped over the feet), at rest; speed
+    unknown: ``balance="stance"`` (a standing stance only); otherwise ``velocity_share`` of Kin's velocity
+    (:func:`reset_velocities`)."""
+    if balance_speed <= 0.0:
+        balance: bool | str = False
+    elif not moving or speed is None:
+        balance = "stance"
+    else:
+        balance = speed < balance_speed
+    plan: dict = {"balance": balance}
+    if moving and balance is False and last_two is not None:
+        plan.update(reset_velocities(*last_two, velocity_share))
+    return plan
 
 
 def reset_velocities(prev: Pose, cur: Pose, span: float, share: float) -> dict[str, np.ndarray]:

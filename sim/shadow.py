@@ -330,8 +330,9 @@ class ShadowSim(VecShadowSim):
     def place(self, root_pos, root_quat, hinges, lift: float = RESET_LIFT, balance: bool | str = False,
               **velocities) -> np.ndarray:
         """The fall reset: the pose (hinges clipped to their limits), tipped over its feet first when
-        ``balance`` (:func:`balanced_root`; ``"stance"``: only a standing stance, ``require_stance``), lifted clear of the floor (:func:`lifted_root`), with the
-        ``velocities`` of :meth:`reset_pose` (default at rest).  Returns the root position used."""
+        ``balance`` (:func:`balanced_root`; ``"stance"``: only a standing stance, ``require_stance``), lifted
+        clear of the floor (:func:`lifted_root`), with the ``velocities`` of :meth:`reset_pose` (default at
+        rest).  Returns the root position used."""
         hinges = np.clip(np.asarray(hinges, np.float64), sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
         pos, quat = np.asarray(root_pos, np.float64), np.asarray(root_quat, np.float64)
         if balance:

@@ -80,16 +80,16 @@ class _Sim:
             self._speed.push(k.timestamp, k.root_pos)
 
     def reset_to(self, k, moving: bool = False) -> None:
-        from physhmr.runtime.stages import balance_mode, reset_velocities
+        from physhmr.runtime.stages import reset_plan
 
         self._see(k)
-        speed = self._speed.speed() if moving else None  # unknown at the clip's first start
-        balance = balance_mode(speed, self.balance_speed)
-        vel = {}
-        if moving and balance is False and len(self._hist) == 2:  # moving: with a share of Kin's velocity
+        last_two = None
+        if len(self._hist) == 2:
             a, b = self._hist
-            vel = reset_velocities(a, b, b.timestamp - a.timestamp, self.reset_velocity)
-        self.sim.place(k.root_pos, k.root_quat, k.hinges, balance=balance, **vel)
+            last_two = (a, b, b.timestamp - a.timestamp)
+        # moving=False: the clip's first start (speed unknown)
+        plan = reset_plan(moving, self._speed.speed(), last_two, self.balance_speed, self.reset_velocity)
+        self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
 
     def step(self, targets, k) -> np.ndarray:
         self._see(k)
