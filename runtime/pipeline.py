@@ -52,7 +52,7 @@ from physhmr.runtime.sources import Frame, Source, SourceError
 from physhmr.runtime.stages import (BlazePoseStage, CameraStage, CameraStageConfig, KinState, NonFiniteOutput, Pose,
                                     ReferenceState, StudentPolicy, TeacherPolicy, as_kin_state, blend_pose,
                                     check_finite, estimator_kin_factory, extrapolate, find_bundles, fixed_camera,
-                                    kin_finite, reset_plan, RootSpeed, standing_pose, student_fields)
+                                    kin_finite, KinMotion, reset_plan, standing_pose, start_plan, student_fields)
 from physhmr.runtime.telemetry import LatencyStats, PlausibilityMeter
 from physhmr.sim import skeleton as sk
 from physhmr.sim.humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT
@@ -126,7 +126,7 @@ class PipelineConfig:
     """Clearance (m) above the floor of the lowest keypoint site after a fall reset."""
     reset_balance_speed: float = 0.4
     """A fall reset while Kin's root moves slower than this (m/s, horizontally, over its last 0.33 s:
-    ``stages.RootSpeed``) tips the pose over its feet first (``sim.shadow.balanced_root``) and starts at
+    ``stages.KinMotion``) tips the pose over its feet first (``sim.shadow.balanced_root``) and starts at
     rest: Kin's small joint errors put a standing person's centre of mass 10-15 cm off their feet, and a
     humanoid reset there topples.  Speed unknown (just acquired): only a standing stance is tipped.  0:
     never (session 12, committed student, the harness's 16 gesture clips: 17 fall resets -> 5)."""
@@ -134,6 +134,12 @@ class PipelineConfig:
     """Share of Kin's velocity (between its last two estimates, capped: ``stages.reset_velocities``) a
     fall reset of a moving person (not tipped over the feet) starts with; 0: at rest (session 12, 16
     walks: 14 -> 11 fall resets with the balance gate; on all 46 test walks 50 -> 45 alone)."""
+    start_velocity: float = 1.0
+    """The moving start: an avatar put down at rest where a person was just found (speed unknown) is
+    re-placed ``stages.START_SETTLE_S`` (0.3 s) later at Kin's pose with this share of Kin's least-squares
+    velocities over its last 0.33 s (``stages.start_plan``) when Kin's root moves at ``reset_balance_speed``
+    or faster: a walker caught mid-stride and put down at rest stands while the person walks off, and falls.
+    0: off."""
     teleport_distance: float = 0.5
     """A person (re)acquired farther than this (m, horizontally) from the avatar: the avatar is
     reset to them (physics modes) instead of the teacher walking over."""
@@ -310,6 +316,7 @@ class RunSummary:
     schedule_skips: int = 0
     nan_skipped: int = 0
     resets: int = 0
+    moving_starts: int = 0
     diverged: int = 0
     camera: str = ""
     end_reason: str = ""
@@ -687,7 +694,8 @@ class Pipeline:
         self._found_ticks = 0
         self._kin: KinState | None = None
         self._kin_hist: list[tuple[float, Pose]] = []
-        self._kin_speed = RootSpeed()
+        self._kin_motion = KinMotion()
+        self._started_t: float | None = None  # a start at rest awaiting its moving-start decision
         self._kin_obj = self.kin
         self._out_blend: tuple[np.ndarray, int] | None = None  # (pre-reset qpos, ticks left)
         self._tick_index = 0
@@ -742,7 +750,7 @@ class Pipeline:
                 self._kin = k
                 if k.valid:
                     self._kin_hist = (self._kin_hist + [(frame.timestamp, Pose(k.root_pos, k.root_quat, k.hinges))])[-2:]
-                    self._kin_speed.push(frame.timestamp, k.root_pos)
+                    self._kin_motion.push(frame.timestamp, self._kin_hist[-1][1])
             except NonFiniteOutput as exc:
                 nan_skip = True
                 self._nan(str(exc))
@@ -857,6 +865,7 @@ class Pipeline:
         # reference for the teacher: Kin extrapolated to t+1, standing when nobody is there
         standing = self._lost_ticks > self.cfg.no_person_ticks or not self._kin_hist
         if standing:
+            self._started_t = None
             flags |= recmod.FLAG_NO_PERSON
             mode_code = recmod.MODE_CODES["standing"]
             base = self._ref_prev if self._ref_prev is not None else standing_pose(cur)
@@ -875,8 +884,17 @@ class Pipeline:
                 # (re)acquired far from the avatar: start there instead of walking over
                 t1 = tp()
                 self._reset_to(cur_ref, cur, why=f"person found {far:.2f} m from the avatar")
+                self._started_t = self._kin_motion.newest_t
                 self._ref_prev = cur_ref.copy()
                 return 0.0, (tp() - t1) * 1e3, flags, mode_code, True
+            if self._started_t is not None:
+                plan = start_plan(self._kin_motion, self._started_t, self.cfg.reset_balance_speed,
+                                  self.cfg.start_velocity)
+                if not isinstance(plan, str):  # decided ("wait": not yet)
+                    self._started_t = None
+                    if plan is not None:
+                        self._moving_start(cur_ref, cur, plan)
+                        flags |= recmod.FLAG_MOVING_START
             if self._found_ticks <= self.cfg.blend_ticks and self._ref_prev is not None:
                 w = self._found_ticks / (self.cfg.blend_ticks + 1)  # resume smoothly from standing
                 nxt = blend_pose(standing_pose(self._ref_prev), nxt, w)
@@ -926,15 +944,26 @@ class Pipeline:
         if len(self._kin_hist) == 2:
             (ta, pa), (tb, pb) = self._kin_hist
             last_two = (pa, pb, tb - ta)
-        plan = reset_plan(moving, self._kin_speed.speed(), last_two, self.cfg.reset_balance_speed,
+        plan = reset_plan(moving, self._kin_motion.speed(), last_two, self.cfg.reset_balance_speed,
                           self.cfg.reset_velocity)
         pos = self.sim.place(target.root_pos, target.root_quat, target.hinges, lift=self.cfg.reset_lift, **plan)
         lift = float(pos[2] - target.root_pos[2])
         self._targets = self.sim.hinge_pos[0]
         self._out_blend = (np.concatenate([before.root_pos, before.root_quat, before.hinges]), self.cfg.blend_ticks)
+        self._started_t = None
         self.summary.resets += 1
         self.meter.reset()
         log.info("tick %d: %s: reset to the Kin pose (lifted %.3f m)", self._tick_index, why, lift)
+
+    def _moving_start(self, target: Pose, before: Pose, plan: dict) -> None:
+        """The moving start (``stages.start_plan``): re-placed at ``target`` with Kin's velocities; the
+        output blends from ``before``; counted apart from the fall resets."""
+        self.sim.place(target.root_pos, target.root_quat, target.hinges, lift=self.cfg.reset_lift, **plan)
+        self._targets = self.sim.hinge_pos[0]
+        self._out_blend = (np.concatenate([before.root_pos, before.root_quat, before.hinges]), self.cfg.blend_ticks)
+        self.summary.moving_starts += 1
+        log.info("tick %d: moving start: re-placed at the Kin pose with %.2f m/s", self._tick_index,
+                 float(np.linalg.norm(plan["root_linvel"][:2])))
 
     def _finish(self, s: RunSummary) -> None:
         s.fps = s.ticks / s.wall_s if s.wall_s > 0 else 0.0

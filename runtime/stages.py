@@ -300,37 +300,114 @@ RESET_MAX_HINGE_VEL = 10.0
 """rad/s: each hinge's speed cap at a reset (Kin's per-frame hinge noise over 33 ms is large)."""
 
 
-class RootSpeed:
-    """Horizontal root speed (m/s) over the estimates of the last ``window_s`` seconds (net displacement over
-    their span: a standing person's jitter cancels, a walker's 1 m/s does not); ``None`` until two estimates
-    at least ``min_span_s`` apart are in.  Fed with Kin's valid estimates by the runtime and the quality
-    harness alike (the fall reset's balance gate)."""
+class KinMotion:
+    """Kin's valid estimates of the last ``window_s`` seconds, for the fall reset and the moving start, in the
+    runtime and the quality harness alike.  :meth:`speed`: horizontal root speed (m/s; net displacement over
+    the span: a standing person's jitter cancels, a walker's 1 m/s does not); :meth:`velocities`: the
+    least-squares velocities over the window (root, hinges; the root's rotation from the first to the
+    newest estimate), which a moving start is given.  ``None`` until two estimates at least ``min_span_s``
+    apart are in."""
 
     def __init__(self, window_s: float = 0.33, min_span_s: float = 0.05):
         self.window_s, self.min_span_s = float(window_s), float(min_span_s)
         self._t: list[float] = []
-        self._xy: list[np.ndarray] = []
+        self._poses: list[Pose] = []
 
-    def push(self, t: float, root_pos) -> None:
+    def push(self, t: float, pose: Pose) -> None:
         if self._t and t <= self._t[-1]:
             return
         self._t.append(float(t))
-        self._xy.append(np.asarray(root_pos, np.float64)[:2].copy())
+        self._poses.append(Pose(np.array(pose.root_pos, np.float64), np.array(pose.root_quat, np.float64),
+                                np.array(pose.hinges, np.float64)))
         while self._t[-1] - self._t[0] > self.window_s:
             self._t.pop(0)
-            self._xy.pop(0)
+            self._poses.pop(0)
+
+    @property
+    def newest_t(self) -> float | None:
+        return self._t[-1] if self._t else None
+
+    def span(self) -> float:
+        return self._t[-1] - self._t[0] if self._t else 0.0
 
     def speed(self) -> float | None:
-        if len(self._t) < 2 or self._t[-1] - self._t[0] < self.min_span_s:
+        if len(self._t) < 2 or self.span() < self.min_span_s:
             return None
-        return float(np.linalg.norm(self._xy[-1] - self._xy[0])) / (self._t[-1] - self._t[0])
+        d = self._poses[-1].root_pos[:2] - self._poses[0].root_pos[:2]
+        return float(np.linalg.norm(d)) / self.span()
+
+    def feet_travel(self) -> float:
+        """m: the most the left-to-right ankle vector (horizontal, world) moved from the window's first
+        estimate: a step moves one foot against the other (a walker: 0.2-0.8 m over 0.3 s), while a drift of
+        Kin's root moves both (a standing person: under 0.13 m in 90 % of the test gestures' starts)."""
+        if len(self._poses) < 2:
+            return 0.0
+        global _FK
+        if _FK is None:
+            from physhmr.sim.motion import Kinematics
+            _FK = Kinematics()
+        bpos, _, _ = _FK(np.stack([p.root_pos for p in self._poses]), np.stack([p.root_quat for p in self._poses]),
+                         np.stack([p.hinges for p in self._poses]))
+        d = bpos[:, sk.BODY_INDEX["L_Ankle"], :2] - bpos[:, sk.BODY_INDEX["R_Ankle"], :2]
+        return float(np.linalg.norm(d - d[0], axis=1).max())
+
+    def velocities(self, share: float) -> dict[str, np.ndarray] | None:
+        """``share`` of the window's least-squares root and hinge velocities and of its mean root angular
+        velocity, capped (``RESET_MAX_*``), as ``ShadowSim.reset_pose``'s velocity keywords; None before
+        :meth:`speed` is known."""
+        if self.speed() is None:
+            return None
+        t = np.asarray(self._t)
+        dt = t - t.mean()
+
+        def slope(x: np.ndarray) -> np.ndarray:
+            return dt @ (x - x.mean(0)) / float(dt @ dt)
+
+        lin = _cap(share * slope(np.stack([p.root_pos for p in self._poses])), RESET_MAX_LINVEL)
+        hv = np.clip(share * slope(np.stack([p.hinges for p in self._poses])), -RESET_MAX_HINGE_VEL, RESET_MAX_HINGE_VEL)
+        dq = rot.quat_mul(self._poses[-1].root_quat, rot.quat_conj(self._poses[0].root_quat))
+        ang = _cap(share * rot.quat_to_axis_angle(dq) / self.span(), RESET_MAX_ANGVEL)
+        return {"root_linvel": lin, "root_angvel": ang, "hinge_vel": hv}
+
+
+def _cap(v: np.ndarray, m: float) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v * (m / n) if n > m else v
+
+
+_FK = None  # sim.motion.Kinematics, made on first use
+
+START_SETTLE_S = 0.3
+"""s: how long after a start at rest (just acquired, speed unknown) the moving start decides."""
+START_STEP_M = 0.15
+"""m: the feet's relative travel (:meth:`KinMotion.feet_travel`) over the window that tells a walker from a
+standing person whose Kin root drifts while its filter settles (12 % of the test gestures' starts read
+>= 0.4 m/s; 2.5 % with this too, against 88 % of the walks' starts)."""
+
+
+def start_plan(motion: KinMotion, started_t: float, balance_speed: float, share: float,
+               settle_s: float = START_SETTLE_S, step_m: float = START_STEP_M) -> dict | str | None:
+    """The moving start, for the runtime and the quality harness alike: an avatar put down at rest where a
+    person was just found (speed unknown) is re-placed, ``settle_s`` after, with ``share`` of Kin's
+    velocities over the window (:meth:`KinMotion.velocities`) when the person walks: Kin's root moves at
+    ``balance_speed`` or faster and the feet moved against each other by ``step_m`` -- a walker caught
+    mid-stride and put down at rest stands still while the person walks off, and falls.  Returns "wait"
+    (not yet ``settle_s`` of estimates since ``started_t``), None (no moving start: standing, unknown, or
+    ``share`` 0) or ``ShadowSim.place``'s keywords."""
+    newest = motion.newest_t
+    if newest is None or newest - started_t < settle_s - 1e-9:
+        return "wait"
+    speed = motion.speed()
+    if share <= 0.0 or speed is None or speed < max(balance_speed, 1e-9) or motion.feet_travel() < step_m:
+        return None
+    return {"balance": False, **motion.velocities(share)}
 
 
 def reset_plan(moving: bool, speed: float | None, last_two: tuple[Pose, Pose, float] | None,
                balance_speed: float, velocity_share: float) -> dict:
     """The keywords of ``ShadowSim.place`` for a fall reset, for the runtime and the quality harness alike.
     ``moving``: a fall while the person is tracked (else: just (re)acquired, speed unknown); ``speed``: Kin's
-    root speed (:class:`RootSpeed`); ``last_two``: Kin's last two estimates and their span (s), or None.
+    root speed (:class:`KinMotion`); ``last_two``: Kin's last two estimates and their span (s), or None.
     Kin slower than ``balance_speed`` (m/s; 0: never): ``balance`` (tipped over the feet), at rest; speed
     unknown: ``balance="stance"`` (a standing stance only); otherwise ``velocity_share`` of Kin's velocity
     (:func:`reset_velocities`)."""
@@ -354,13 +431,9 @@ def reset_velocities(prev: Pose, cur: Pose, span: float, share: float) -> dict[s
         z = np.zeros(3)
         return {"root_linvel": z, "root_angvel": z.copy(), "hinge_vel": np.zeros(sk.NUM_HINGES)}
 
-    def cap(v: np.ndarray, m: float) -> np.ndarray:
-        n = float(np.linalg.norm(v))
-        return v * (m / n) if n > m else v
-
-    lin = cap(share * (np.asarray(cur.root_pos) - prev.root_pos) / span, RESET_MAX_LINVEL)
+    lin = _cap(share * (np.asarray(cur.root_pos) - prev.root_pos) / span, RESET_MAX_LINVEL)
     dq = rot.quat_mul(np.asarray(cur.root_quat), rot.quat_conj(np.asarray(prev.root_quat)))
-    ang = cap(share * rot.quat_to_axis_angle(dq) / span, RESET_MAX_ANGVEL)
+    ang = _cap(share * rot.quat_to_axis_angle(dq) / span, RESET_MAX_ANGVEL)
     hv = np.clip(share * (np.asarray(cur.hinges) - prev.hinges) / span, -RESET_MAX_HINGE_VEL, RESET_MAX_HINGE_VEL)
     return {"root_linvel": lin, "root_angvel": ang, "hinge_vel": hv}
 

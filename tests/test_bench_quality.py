@@ -79,3 +79,28 @@ def test_tune_kin_never_makes_the_objective_worse(monkeypatch):
     cfg, start, best = tune_kin.tune([clip], KinConfig(pos_accel_std=50.0), sweeps=1, say=lambda *_: None)
     assert best <= start
     assert cfg.pos_accel_std in (0.75, 50.0) and cfg.floor_weight in (0.0, 1.0, KinConfig().floor_weight)
+
+
+def test_wilson_interval_brackets_the_rate():
+    lo, hi = B.wilson_interval(14, 16)
+    assert 60.0 < lo < 87.5 < hi < 98.0  # 14 of 16: the SR target of 90 % is inside the interval
+    assert B.wilson_interval(0, 10)[0] == 0.0 and B.wilson_interval(10, 10)[1] == 100.0
+    a, b = B.wilson_interval(140, 160)
+    assert b - a < hi - lo  # ten times the trials: a narrower interval
+    assert all(np.isnan(B.wilson_interval(0, 0)))
+
+
+def test_several_camera_seeds_pool_one_run_per_clip_and_seed(tmp_path):
+    clips = [("walk", procedural.walk(60 / 30.0).slice(0, 60))]
+    ctx = B.Context(30.0, None, None)
+    rows, _ = B.run_synthetic(clips, ["kin-ik"], ctx, camera_seed=[7, 8], noise=Noise())
+    kin = [r for r in rows if r["method"] == "kin-ik"]
+    assert [r["clip"] for r in kin] == ["walk#7", "walk#8"]
+    assert kin[0]["mpjpe"] != kin[1]["mpjpe"]  # another camera and detector noise per seed
+    one, _ = B.run_synthetic(clips, ["kin-ik"], ctx, camera_seed=8, noise=Noise())
+    assert next(r for r in one if r["method"] == "kin-ik")["mpjpe"] == pytest.approx(kin[1]["mpjpe"])
+    s = next(r for r in B.summarise(rows) if r["method"] == "kin-ik")
+    assert s["clips"] == 2 and s["sr_pa100_lo"] <= s["sr_pa100"] <= s["sr_pa100_hi"]
+    assert s["mpjpe_all_se"] == pytest.approx(abs(kin[0]["mpjpe"] - kin[1]["mpjpe"]) / 2)
+    B.write_outputs(B.summarise(rows), rows, tmp_path, "two seeds")
+    assert "Wilson" in (tmp_path / "table.md").read_text()

@@ -141,7 +141,7 @@ def test_fall_reset_starts_with_a_share_of_kins_velocity(wave, teacher0):
 def test_fall_reset_is_tipped_over_the_feet_only_when_kin_stands(wave, teacher0):
     import mujoco
 
-    from physhmr.runtime.stages import Pose, RootSpeed
+    from physhmr.runtime.stages import KinMotion, Pose
     from physhmr.sim.rotations import quat_from_axis
 
     lean = Pose(np.array([0.0, 0.0, sk.standing_height()]), quat_from_axis("y", np.array(0.15)),
@@ -160,9 +160,9 @@ def test_fall_reset_is_tipped_over_the_feet_only_when_kin_stands(wave, teacher0)
                                             reset_balance_speed=gate, reset_velocity=0.5))
         p._init_state()
         p.summary = type("S", (), {"resets": 0})()
-        p._kin_speed = RootSpeed()
+        p._kin_motion = KinMotion()
         for i in range(8):  # Kin's root standing still, or walking at 1 m/s
-            p._kin_speed.push(i / 30.0, [speed * i / 30.0, 0.0, 0.9])
+            p._kin_motion.push(i / 30.0, Pose(np.array([speed * i / 30.0, 0.0, 0.9]), lean.root_quat, lean.hinges))
         moved = Pose(lean.root_pos + [speed / 30.0, 0.0, 0.0], lean.root_quat, lean.hinges)
         p._kin_hist = [(6 / 30.0, lean), (7 / 30.0, moved)]
         p._reset_to(moved, p._current_pose(), moving=True)
@@ -171,16 +171,19 @@ def test_fall_reset_is_tipped_over_the_feet_only_when_kin_stands(wave, teacher0)
         assert float(p.sim.qvel[0, 0]) == pytest.approx(0.5 * speed if (gate, speed) != (0.4, 0.0) else 0.0)
     assert offs[(0.4, 0.0)] < 0.01  # standing: balanced
     assert offs[(0.0, 0.0)] > 0.1 and offs[(0.4, 1.0)] > 0.1  # gate off, or a walker: Kin's pose as it is
-    s = RootSpeed(window_s=0.33)
-    assert s.speed() is None
+    def at(x, y=0.0):
+        return Pose(np.array([x, y, 0.9]), lean.root_quat, lean.hinges)
+
+    s = KinMotion(window_s=0.33)
+    assert s.speed() is None and s.velocities(1.0) is None
     for i in range(30):  # a walker at 1 m/s
-        s.push(i / 30.0, [i / 30.0, 0.0, 0.9])
+        s.push(i / 30.0, at(i / 30.0))
     assert s.speed() == pytest.approx(1.0)
-    s.push(0.5, [5.0, 0.0, 0.9])  # out of order: ignored
+    s.push(0.5, at(5.0))  # out of order: ignored
     assert s.speed() == pytest.approx(1.0)
-    still = RootSpeed()
+    still = KinMotion()
     for i in range(30):  # standing, +-2 cm of jitter (1.2 m/s frame to frame): well under the gate
-        still.push(i / 30.0, [0.02 * (-1) ** i, 0.0, 0.9])
+        still.push(i / 30.0, at(0.02 * (-1) ** i))
     assert still.speed() < 0.15
 
 
@@ -480,3 +483,81 @@ def test_realtime_ticks_follow_results_of_a_drifting_source(wave, rate, fps):
     assert wait["p50"] < 5.0, wait  # generous: a loaded machine delays wake-ups by a few ms
     duration = wave.num_frames / rate
     assert s.ticks >= 0.8 * 30 * duration and s.ticks <= 30 * duration + 3 and s.error == ""
+
+
+def test_kin_motion_velocities_are_least_squares_over_the_window():
+    from physhmr.runtime.stages import RESET_MAX_LINVEL, KinMotion, Pose
+    from physhmr.sim import rotations as rot
+
+    rng = np.random.default_rng(0)
+    m = KinMotion(window_s=0.33)
+    h = np.zeros(sk.NUM_HINGES)
+    for i in range(20):  # 1.2 m/s along x, 0.6 rad/s about z, hinge 0 at 0.5 rad/s; +-3 cm of root jitter
+        t = i / 30.0
+        m.push(t, Pose(np.array([1.2 * t, 0.0, 0.9]) + rng.normal(0, 0.03, 3) * [1, 1, 0],
+                       rot.quat_from_axis("z", np.array(0.6 * t)), h + np.eye(sk.NUM_HINGES)[0] * 0.5 * t))
+    v = m.velocities(1.0)
+    assert v["root_linvel"][0] == pytest.approx(1.2, abs=0.25)  # Kin's frame-to-frame jitter: +-1.8 m/s
+    np.testing.assert_allclose(v["root_angvel"], [0, 0, 0.6], atol=1e-6)
+    assert v["hinge_vel"][0] == pytest.approx(0.5) and not v["hinge_vel"][1:].any()
+    half = m.velocities(0.5)
+    np.testing.assert_allclose(half["root_linvel"], 0.5 * v["root_linvel"])
+    fast = KinMotion()
+    for i in range(5):
+        fast.push(i / 30.0, Pose(np.array([0.5 * i, 0.0, 0.9]), np.array([1.0, 0, 0, 0]), h))  # 15 m/s
+    assert np.linalg.norm(fast.velocities(1.0)["root_linvel"]) == pytest.approx(RESET_MAX_LINVEL)
+
+
+def test_start_plan_waits_then_moves_a_walker_and_leaves_a_stander():
+    from physhmr.runtime.stages import START_SETTLE_S, KinMotion, Pose, start_plan
+
+    walk, wave = procedural.walk(1.0, speed=1.2), procedural.wave(1.0)
+    cases = (("walker", walk, 0.0, True), ("stander", wave, 0.0, False),
+             ("stander whose Kin root drifts at 1 m/s", wave, 1.0, False))
+    for what, clip, drift, moves in cases:
+        m = KinMotion()
+
+        def push(i):
+            m.push(i / 30.0, Pose(clip.root_pos[i] + [drift * i / 30.0, 0.0, 0.0], clip.root_quat[i], clip.hinges[i]))
+
+        push(0)
+        assert start_plan(m, 0.0, 0.4, 1.0) == "wait", what  # just acquired: speed unknown
+        i = 1
+        while i / 30.0 < START_SETTLE_S - 1e-9:
+            push(i)
+            assert start_plan(m, 0.0, 0.4, 1.0) == "wait", what
+            i += 1
+        push(i)
+        plan = start_plan(m, 0.0, 0.4, 1.0)
+        if not moves:
+            assert plan is None, what  # it keeps its start at rest
+            continue
+        assert m.feet_travel() > 0.2 and plan["balance"] is False
+        assert plan["root_linvel"][0] == pytest.approx(1.2, abs=0.3)
+        assert start_plan(m, 0.0, 0.4, 0.0) is None  # share 0: the moving start is off
+        assert start_plan(m, 0.0, 2.0, 1.0) is None  # slower than the gate
+
+
+def test_walker_found_far_away_gets_a_moving_start(tmp_path, teacher0):
+    from physhmr.runtime.stages import START_SETTLE_S
+
+    walker = procedural.walk(2.0, speed=1.2).with_root_offset([2.0, 1.0, 0.0])
+    s, rec = {}, {}
+    for share in (1.0, 0.0):
+        opened, _ = synthetic(walker)
+        s[share] = _run(opened, mode="track", teacher=str(teacher0), record=str(tmp_path / f"r{share}.npz"),
+                        start_velocity=share, blend_ticks=1)
+        rec[share] = load_recording(tmp_path / f"r{share}.npz")
+        assert rec[share]["flags"][0] & recmod.FLAG_RESET  # found 2.2 m away: put down there at rest
+    moved = np.nonzero(rec[1.0]["flags"] & recmod.FLAG_MOVING_START)[0]
+    assert s[1.0].moving_starts == 1 and len(moved) == 1
+    assert s[0.0].moving_starts == 0 and not (rec[0.0]["flags"] & recmod.FLAG_MOVING_START).any()
+    i = int(moved[0])
+    assert START_SETTLE_S * 30 <= i <= START_SETTLE_S * 30 + 2  # decided once 0.3 s of Kin estimates are in
+    assert not (rec[0.0]["flags"][1:i + 2] & recmod.FLAG_RESET).any()
+    # re-placed at the walker, who has walked on 0.36 m; without it the avatar is still where it was put
+    gap = {k: float(np.linalg.norm(r["qpos"][i + 1, :2] - walker.root_pos[i + 1, :2])) for k, r in rec.items()}
+    assert gap[1.0] < 0.1 < 0.25 < gap[0.0]
+    still = procedural.wave(1.5).with_root_offset([2.0, 1.0, 0.0])
+    opened, _ = synthetic(still)
+    assert _run(opened, mode="track", teacher=str(teacher0), start_velocity=1.0).moving_starts == 0

@@ -539,6 +539,13 @@ def test_bench_track_and_v2a_rows(tmp_path):
     summary = B.summarise(rows)
     assert [s["method"] for s in summary] == ["gt", *methods] and "mpjpe_all" in summary[1]
     assert "resets" in B.write_outputs(summary, rows, tmp_path / "bq", "test").read_text()
+    assert all(r["moving_starts"] == 0 for r in rows)  # start_velocity 0 (the Context's default): none
+    # the runtime's moving start: the walker's start at rest is re-placed with Kin's velocities, the waver's not
+    ctx2 = B.Context(30.0, None, None, teacher, student, reset_balance_speed=0.4, reset_velocity=0.5, start_velocity=1.0)
+    rows2, _ = B.run_synthetic(clips, ["track"], ctx2, camera_seed=3, noise=Noise(enabled=False))
+    by2 = {(r["clip"], r["method"]): r for r in rows2}
+    assert by2[("walk", "track")]["moving_starts"] == 1 and by2[("wave", "track")]["moving_starts"] == 0
+    assert by2[("walk", "track")]["mpjpe"] != by[("walk", "track")]["mpjpe"]
 
 
 def test_runtime_refuses_an_ablation_bundle_the_harness_runs(tmp_path):

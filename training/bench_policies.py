@@ -13,8 +13,9 @@ Both run the runtime's own pieces on one :class:`~physhmr.sim.shadow.ShadowSim` 
   of the stream's per-tick inputs (``training.student_streams.stream_obs``: the encoder stepped over
   the received frames, delay and drops as the runtime sees them).
 
-The humanoid starts at Kin's first estimate; when it falls (``ShadowSim.fallen``) it is reset to the
-current Kin pose, as the runtime does, and the reset is counted.  Output: the simulated bodies (T, 24, 3).
+The humanoid starts at Kin's first estimate (at rest; a moving person's start is re-placed with Kin's
+velocities 0.3 s later: the runtime's moving start); when it falls (``ShadowSim.fallen``) it is reset to
+the current Kin pose, as the runtime does, and the reset is counted.  Output: the simulated bodies (T, 24, 3).
 """
 
 from __future__ import annotations
@@ -58,26 +59,34 @@ def kin_ticks(ctx, stream) -> list:
 
 
 class _Sim:
-    """A ShadowSim that starts at and falls back to Kin poses (the runtime's reset, with
-    ``reset_velocity``: that share of Kin's velocity between its last two distinct estimates,
-    ``runtime.stages.reset_velocities``; tipped over its feet when Kin's root is slower than
-    ``balance_speed``, ``sim.shadow.balanced_root``)."""
+    """A ShadowSim that starts at and falls back to Kin poses, as the runtime does: the clip's first start
+    is the runtime's acquisition (at rest, speed unknown: a standing stance tipped over its feet), followed
+    ``START_SETTLE_S`` later by its moving start (``runtime.stages.start_plan``: re-placed with
+    ``start_velocity`` of Kin's velocities when Kin's root moves at ``balance_speed`` or faster); a fall
+    reset keeps ``reset_velocity`` of Kin's velocity between its last two distinct estimates
+    (``runtime.stages.reset_velocities``) or, slower than ``balance_speed``, is tipped over its feet at rest
+    (``sim.shadow.balanced_root``).  ``resets`` counts the falls, ``starts`` the moving starts."""
 
-    def __init__(self, reset_velocity: float = 0.0, balance_speed: float = 0.0):
-        from physhmr.runtime.stages import RootSpeed
+    def __init__(self, reset_velocity: float = 0.0, balance_speed: float = 0.0, start_velocity: float = 0.0):
+        from physhmr.runtime.stages import KinMotion
         from physhmr.sim.shadow import ShadowSim
 
         self.sim = ShadowSim()
         self.resets = 0
+        self.starts = 0
         self.reset_velocity = reset_velocity
         self.balance_speed = balance_speed
+        self.start_velocity = start_velocity
         self._hist: list = []  # the last two Kin frames with distinct timestamps (the runtime's _kin_hist)
-        self._speed = RootSpeed()
+        self._motion = KinMotion()
+        self._started_t: float | None = None  # a start at rest awaiting its moving-start decision
 
     def _see(self, k) -> None:
+        from physhmr.runtime.stages import Pose
+
         if not self._hist or k.timestamp != self._hist[-1].timestamp:
             self._hist = (self._hist + [k])[-2:]
-            self._speed.push(k.timestamp, k.root_pos)
+            self._motion.push(k.timestamp, Pose(k.root_pos, k.root_quat, k.hinges))
 
     def reset_to(self, k, moving: bool = False) -> None:
         from physhmr.runtime.stages import reset_plan
@@ -87,9 +96,29 @@ class _Sim:
         if len(self._hist) == 2:
             a, b = self._hist
             last_two = (a, b, b.timestamp - a.timestamp)
-        # moving=False: the clip's first start (speed unknown)
-        plan = reset_plan(moving, self._speed.speed(), last_two, self.balance_speed, self.reset_velocity)
+        plan = reset_plan(moving, self._motion.speed(), last_two, self.balance_speed, self.reset_velocity)
         self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
+        self._started_t = None
+
+    def start(self, k) -> None:
+        """The clip's first start (the runtime's acquisition far from the avatar)."""
+        self.reset_to(k, moving=False)
+        self._started_t = float(k.timestamp)
+
+    def observe(self, k) -> None:
+        """Once per tick, before the policy reads the state: Kin's estimate in, and the moving start."""
+        from physhmr.runtime.stages import start_plan
+
+        self._see(k)
+        if self._started_t is None:
+            return
+        plan = start_plan(self._motion, self._started_t, self.balance_speed, self.start_velocity)
+        if isinstance(plan, str):  # "wait"
+            return
+        self._started_t = None
+        if plan is not None:
+            self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
+            self.starts += 1
 
     def step(self, targets, k) -> np.ndarray:
         self._see(k)
@@ -98,6 +127,11 @@ class _Sim:
             self.reset_to(k, moving=True)
             self.resets += 1
         return self.sim.body_pos[0].copy()
+
+
+def _sim_for(ctx) -> _Sim:
+    return _Sim(getattr(ctx, "reset_velocity", 0.0), getattr(ctx, "reset_balance_speed", 0.0),
+                getattr(ctx, "start_velocity", 0.0))
 
 
 def track_method(ctx, teacher: str | Path | None = None) -> Callable:
@@ -110,11 +144,12 @@ def track_method(ctx, teacher: str | Path | None = None) -> Callable:
 
     def run(stream) -> np.ndarray:
         ks = kin_ticks(ctx, stream)
-        s = _Sim(getattr(ctx, "reset_velocity", 0.0), getattr(ctx, "reset_balance_speed", 0.0))
-        s.reset_to(ks[0])
+        s = _sim_for(ctx)
+        s.start(ks[0])
         out = np.empty((len(ks), sk.NUM_BODIES, 3))
         prev = Pose(ks[0].root_pos, ks[0].root_quat, ks[0].hinges)
         for t, k in enumerate(ks):
+            s.observe(k)
             cur = Pose(k.root_pos, k.root_quat, k.hinges)
             nxt = extrapolate(prev, cur, 1.0)
             ref = ref_state(cur, nxt, dt)
@@ -122,6 +157,7 @@ def track_method(ctx, teacher: str | Path | None = None) -> Callable:
             out[t] = s.step(targets, k)
             prev = cur
         run.resets = getattr(run, "resets", 0) + s.resets
+        run.starts = getattr(run, "starts", 0) + s.starts
         return out
 
     return run
@@ -154,10 +190,11 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
             else:
                 px, conf, root = other.ray_px, other.ray_conf, other.root_estimate
         feat = np.zeros_like(so.feature) if variant == "nofeat" else so.feature
-        s = _Sim(getattr(ctx, "reset_velocity", 0.0), getattr(ctx, "reset_balance_speed", 0.0))
-        s.reset_to(ks[0])
+        s = _sim_for(ctx)
+        s.start(ks[0])
         out = np.empty((len(ks), sk.NUM_BODIES, 3))
         for t, k in enumerate(ks):
+            s.observe(k)
             body = BodyState.from_sim(s.sim)
             obs = student_obs(body, s.sim.site_pos, feat[t:t + 1], so.root_rot_next_cam[t:t + 1],
                               px[t:t + 1], conf[t:t + 1], so.K, so.T_hat_c2w)
@@ -165,6 +202,7 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
                 obs = apply_guidance(obs, mode, body, root[t:t + 1] if root is not None else None)
             out[t] = s.step(policy.targets_from_obs(obs), k)
         run.resets = getattr(run, "resets", 0) + s.resets
+        run.starts = getattr(run, "starts", 0) + s.starts
         return out
 
     return run
@@ -197,7 +235,8 @@ def recording_metrics(path: str | Path) -> dict:
 
 def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: str | Path | None = None,
                 student: str | Path | None = None, max_frames: int = 0,
-                reset_velocity: float | None = None, reset_balance_speed: float | None = None) -> list[dict]:
+                reset_velocity: float | None = None, reset_balance_speed: float | None = None,
+                start_velocity: float | None = None) -> list[dict]:
     """``video`` through the whole runtime once per mode (BlazePose runs once: the kinematic run's
     recording is replayed for the others); per mode the fall resets and :func:`recording_metrics`."""
     from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
@@ -215,10 +254,13 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
             cfg.reset_velocity = reset_velocity
         if reset_balance_speed is not None:
             cfg.reset_balance_speed = reset_balance_speed
+        if start_velocity is not None:
+            cfg.start_velocity = start_velocity
         src = open_source(str(first or video), cfg)
         s = Pipeline(src, cfg).run()
         if first is None:
             first = rec
-        rows.append({"mode": s.mode, "ticks_total": s.ticks, "resets": s.resets, "diverged": s.diverged,
+        rows.append({"mode": s.mode, "ticks_total": s.ticks, "resets": s.resets, "moving_starts": s.moving_starts,
+                     "diverged": s.diverged,
                      "nan_skipped": s.nan_skipped, **recording_metrics(rec)})
     return rows

@@ -32,7 +32,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -59,6 +59,8 @@ class Context:
     """Physics rows: resets below this Kin root speed (m/s) tipped over the feet (the runtime's ``reset_balance_speed``)."""
     reset_velocity: float = 0.0
     """Physics rows: share of Kin's velocity a fall reset starts with (the runtime's ``reset_velocity``)."""
+    start_velocity: float = 0.0
+    """Physics rows: share of Kin's velocities the moving start gives (the runtime's ``start_velocity``; 0: none)."""
 
 
 def _pose_frames(stream, t: int) -> SimpleNamespace:
@@ -160,31 +162,53 @@ def test_clips(library: Path, split_file: Path, clip_len: int = 100, max_clips: 
     return [(name, c.slice(s, s + clip_len)) for name, c, s in out]
 
 
-def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int = CAMERA_SEED, noise=None):
-    """Per clip and method the metric dict; the gt row is always included."""
+def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int | Sequence[int] = CAMERA_SEED, noise=None):
+    """Per clip and method the metric dict; the gt row is always included.  ``camera_seed``: one seed, or
+    several (each clip is then run once per seed, under another camera and detector noise, and named
+    ``clip#seed``): the physics rows' falls are chaotic -- a small change re-rolls which clips fall -- so
+    comparing two policies needs more trials than one camera per clip gives."""
     from tqdm import tqdm
 
     from .synthetic import Noise, make_stream
     from .noise_model import NoiseModel
 
+    seeds = [int(camera_seed)] if np.isscalar(camera_seed) else [int(s) for s in camera_seed]
+    if not seeds:
+        raise ValueError("run_synthetic: no camera seed")
     noise = noise or Noise(model=NoiseModel.load())
     runners = {m: METHODS[m](ctx) for m in methods}
     rows = []
     timing = {m: 0.0 for m in methods}
-    for i, (name, clip) in enumerate(tqdm(clips, desc="bench quality", unit="clip")):
-        rng = np.random.default_rng([camera_seed, i])
+    trials = [(seed, i, name, clip) for seed in seeds for i, (name, clip) in enumerate(clips)]
+    for seed, i, name, clip in tqdm(trials, desc="bench quality", unit="clip"):
+        rng = np.random.default_rng([seed, i])
+        if len(seeds) > 1:
+            name = f"{name}#{seed}"
         st = make_stream(clip, rng, noise=noise, name=name)
         gt = clip.body_pos
-        rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps), "resets": 0})
+        rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps), "resets": 0, "moving_starts": 0})
         for m, run in runners.items():
             t0 = time.perf_counter()
-            before = getattr(run, "resets", 0)
+            before, starts = getattr(run, "resets", 0), getattr(run, "starts", 0)
             pred = run(st)
             timing[m] += time.perf_counter() - t0
             rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps),
-                         "resets": getattr(run, "resets", 0) - before})  # physics rows: fall resets
-    frames = sum(len(c) for _, c in clips)
+                         "resets": getattr(run, "resets", 0) - before,  # physics rows: fall resets
+                         "moving_starts": getattr(run, "starts", 0) - starts})
+    frames = len(seeds) * sum(len(c) for _, c in clips)
     return rows, {m: 1000 * timing[m] / max(frames, 1) for m in methods}
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval (%, %) of a rate of ``k`` in ``n`` (the SR's uncertainty: 14 of 16 is
+    62-97 %)."""
+    if n <= 0:
+        return math.nan, math.nan
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return 100 * max(0.0, c - h), 100 * min(1.0, c + h)
 
 
 def summarise(rows: list[dict]) -> list[dict]:
@@ -205,6 +229,12 @@ def summarise(rows: list[dict]) -> list[dict]:
             row[f"{k}_own"] = float(np.nanmean([r[k] for r in own])) if own else math.nan
             row[f"{k}_all"] = float(np.nanmean([r[k] for r in mine]))
         row["resets"] = int(sum(r.get("resets", 0) for r in mine))
+        row["fell_pct"] = 100 * float(np.mean([r.get("resets", 0) > 0 for r in mine]))
+        row["moving_starts"] = int(sum(r.get("moving_starts", 0) for r in mine))
+        k = sum(bool(r["success_pa100"]) for r in mine)
+        row["sr_pa100_lo"], row["sr_pa100_hi"] = wilson_interval(k, len(mine))
+        mp = np.array([r["mpjpe"] for r in mine], np.float64)
+        row["mpjpe_all_se"] = float(mp.std(ddof=1) / math.sqrt(len(mp))) if len(mp) > 1 else math.nan
         out.append(row)
     return out
 
@@ -229,11 +259,16 @@ def write_outputs(summary: list[dict], rows: list[dict], out: Path, title: str, 
     for r in summary:
         cells = [f"{r[c]:.1f} ({r[c + '_own']:.1f})" for c in cols]
         lines.append(f"| {r['method']} | {r['sr_pa100']:.1f} | {r['sr_pa50_all']:.1f} | " + " | ".join(cells) + " |")
-    lines += ["", "Means over all clips, successes or not (physics rows: fall resets to Kin counted):", "",
-              "| method | resets | " + " | ".join(f"{c.upper()} ({M.METRIC_UNITS[c]})" for c in cols) + " |",
-              "|" + "---|" * (2 + len(cols))]
+    lines += ["", "Means over all clips, successes or not (physics rows: fall resets to Kin counted; SR with its 95 % "
+              "Wilson interval, MPJPE +- its standard error over the clips):", "",
+              "| method | resets | clips with a reset (%) | moving starts | SR PA<100 (%) [95 %] | "
+              + " | ".join(f"{c.upper()} ({M.METRIC_UNITS[c]})" for c in cols) + " |",
+              "|" + "---|" * (5 + len(cols))]
     for r in summary:
-        lines.append(f"| {r['method']} | {r.get('resets', 0)} | " + " | ".join(f"{r[c + '_all']:.1f}" for c in cols) + " |")
+        cells = [f"{r[c + '_all']:.1f}" + (f" ± {r['mpjpe_all_se']:.1f}" if c == "mpjpe" else "") for c in cols]
+        lines.append(f"| {r['method']} | {r.get('resets', 0)} | {r['fell_pct']:.1f} | {r.get('moving_starts', 0)} | "
+                     f"{r['sr_pa100']:.1f} "
+                     f"[{r['sr_pa100_lo']:.0f}-{r['sr_pa100_hi']:.0f}] | " + " | ".join(cells) + " |")
     if extra:
         lines += ["", "```", json.dumps(extra, indent=2), "```"]
     (out / "table.md").write_text("\n".join(lines) + "\n")
@@ -338,14 +373,17 @@ def _run_cli(args) -> int:
         args.reset_velocity = PipelineConfig().reset_velocity
     if args.reset_balance_speed is None:
         args.reset_balance_speed = PipelineConfig().reset_balance_speed
-    if not 0.0 <= args.reset_velocity <= 1.5:
-        raise SystemExit(f"--reset-velocity {args.reset_velocity}: expected a share in [0, 1.5]")
+    if args.start_velocity is None:
+        args.start_velocity = PipelineConfig().start_velocity
+    for flag, v in (("--reset-velocity", args.reset_velocity), ("--start-velocity", args.start_velocity)):
+        if not 0.0 <= v <= 1.5:
+            raise SystemExit(f"{flag} {v}: expected a share in [0, 1.5]")
 
     kin_cfg = KinConfig.from_toml(args.kin_config) if args.kin_config else default_config()
     enc = Path(args.encoder) if args.encoder else DEFAULT_ENCODER
     ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg,
                   Path(args.teacher) if args.teacher else None, Path(args.student) if args.student else None,
-                  args.reset_balance_speed, args.reset_velocity)
+                  args.reset_balance_speed, args.reset_velocity, args.start_velocity)
     out = Path(args.out)
     if args.video and args.video_modes:
         from .bench_policies import video_modes
@@ -353,7 +391,8 @@ def _run_cli(args) -> int:
         if not video.is_file():
             raise SystemExit(f"video not found: {video}")
         rows = video_modes(video, out, [m for m in args.video_modes.split(",") if m], args.teacher, args.student,
-                           reset_velocity=args.reset_velocity, reset_balance_speed=args.reset_balance_speed)
+                           reset_velocity=args.reset_velocity, reset_balance_speed=args.reset_balance_speed,
+                           start_velocity=args.start_velocity)
         cols = ["ticks", "resets", "reprojection_px", "fs", "hv", "penetration", "jitter"]
         lines = [f"# {video.name} through the whole pipeline, per mode (no ground truth)", "",
                  "| mode | " + " | ".join(cols) + " |", "|" + "---|" * (1 + len(cols))]
@@ -389,11 +428,18 @@ def _run_cli(args) -> int:
     clips = test_clips(lib, split, args.clip_len, args.max_clips, contents or None)
     if not clips:
         raise SystemExit(f"no test clips of {args.clip_len} frames" + (f" with content {contents}" if contents else ""))
-    rows, ms = run_synthetic(clips, methods, ctx, args.camera_seed)
+    try:
+        seeds = [int(x) for x in str(args.camera_seed).split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(f"--camera-seed {args.camera_seed!r}: expected an integer or a comma list of integers")
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise SystemExit(f"--camera-seed {args.camera_seed!r}: expected distinct integer seeds")
+    rows, ms = run_synthetic(clips, methods, ctx, seeds)
     summary = summarise(rows)
     subset = f" ({','.join(contents)})" if contents else ""
+    what = f"camera seed {seeds[0]}" if len(seeds) == 1 else f"camera seeds {','.join(map(str, seeds))} ({len(seeds) * len(clips)} runs)"
     md = write_outputs(summary, rows, out, f"Quality benchmark: test split{subset}, {len(clips)} clips of {args.clip_len} frames, "
-                       f"camera seed {args.camera_seed}", extra={"ms_per_frame": ms})
+                       f"{what}", extra={"ms_per_frame": ms})
     print(md.read_text())
     print(f"wrote {out}/table.md, table.csv, chart.png, per_clip.csv")
     return 0
@@ -408,7 +454,9 @@ def register(sub) -> None:
     q.add_argument("--split-file", default=None, help="default: $PHYSHMR_SHARED/mocap/bandai-namco/test_split.txt")
     q.add_argument("--clip-len", type=int, default=100)
     q.add_argument("--max-clips", type=int, default=None, help="evenly spaced subset of the test clips")
-    q.add_argument("--camera-seed", type=int, default=CAMERA_SEED)
+    q.add_argument("--camera-seed", default=str(CAMERA_SEED),
+                   help="camera / noise seed, or a comma list: each clip runs once per seed, pooled (physics rows' "
+                        "falls are chaotic; compare policies over several seeds)")
     q.add_argument("--contents", default=None, help="comma list of content prefixes to keep (e.g. walk)")
     q.add_argument("--encoder", default=None, help=f"encoder bundle folder (default {DEFAULT_ENCODER})")
     q.add_argument("--kin-config", default=None, help="kin TOML (default: the shipped tuned one)")
@@ -425,6 +473,9 @@ def register(sub) -> None:
     q.add_argument("--reset-velocity", type=float, default=None,
                    help="physics rows: share of Kin's velocity a fall reset starts with (default: the runtime's, "
                         "PipelineConfig.reset_velocity)")
+    q.add_argument("--start-velocity", type=float, default=None,
+                   help="physics rows: share of Kin's velocities a moving start gives, 0.3 s after the start at rest "
+                        "(default: the runtime's, PipelineConfig.start_velocity; 0: none)")
     q.add_argument("--out", default="runs/bench_quality")
     q.set_defaults(func=_run_cli)
 
