@@ -37,6 +37,13 @@ _BAD_WARNINGS = [int(mujoco.mjtWarning.mjWARN_BADQPOS), int(mujoco.mjtWarning.mj
                  int(mujoco.mjtWarning.mjWARN_BADQACC)]
 
 
+BLOWUP_SPEED = 25.0
+"""m/s: a root moving faster than this after a step is an explosion (no person moves at half of it; a fall
+from standing height lands at ~4.5 m/s), counted as a divergence.  MuJoCo's instability warnings fire on
+NaN or huge accelerations only: a state it integrates into 20 km/s goes unflagged for a step (seen once in
+the quality harness: the avatar 600 m away for one tick)."""
+
+
 class SimulationDiverged(RuntimeError):
     """MuJoCo flagged an unstable simulation (NaN/Inf/huge accelerations)."""
 
@@ -129,8 +136,9 @@ class VecShadowSim:
         """Advance one control step with PD targets (rad) ``(len(ids), 69)``.
 
         Returns a bool array (len(ids),): True where MuJoCo reported the simulation unstable
-        during this step (MuJoCo then resets that simulation to the model's default pose; the
-        caller must reset it to a pose of its choice — it is never hidden).
+        during this step (MuJoCo then resets that simulation to the model's default pose) or where it
+        blew up (non-finite state, root faster than :data:`BLOWUP_SPEED`); the caller must reset it to a
+        pose of its choice — it is never hidden.
         """
         ids_arr = self._ids(ids)
         targets = np.asarray(targets, np.float64)
@@ -149,7 +157,10 @@ class VecShadowSim:
         counts = self._warning_counts()
         diverged = counts[ids_arr] > self._warn_seen[ids_arr]
         self._warn_seen[ids_arr] = counts[ids_arr]
-        return diverged
+        qv = self._qvel[ids_arr]
+        blown = ~np.isfinite(self._qpos[ids_arr]).all(axis=1) | ~np.isfinite(qv).all(axis=1)
+        blown |= np.einsum("ij,ij->i", qv[:, :3], qv[:, :3]) > BLOWUP_SPEED ** 2
+        return diverged | blown
 
     def _warning_counts(self) -> np.ndarray:
         w = self.batch.warning  # (N, mjNWARNING, 2): (last info, count)

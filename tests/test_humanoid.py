@@ -227,6 +227,17 @@ def test_divergence_is_reported():
     assert v.step(np.zeros((2, 69))).tolist() == [False, False]
 
 
+def test_a_blow_up_mujoco_does_not_flag_is_reported():
+    from physhmr.sim.shadow import BLOWUP_SPEED
+
+    v = VecShadowSim(3)
+    h = np.zeros((3, 69))
+    v.reset(None, [[0, 0, 3.0]] * 3, [[1, 0, 0, 0]] * 3, h,
+            root_linvel=[[0, 0, 0], [0.6 * BLOWUP_SPEED, 0, 0], [0, 3 * BLOWUP_SPEED, 0]])
+    assert v.step(h).tolist() == [False, False, True]  # in the air, no contact: only the speed tells
+    assert v._warning_counts().sum() == 0  # MuJoCo itself saw nothing wrong
+
+
 def test_body_velocity_sensors_match_finite_differences():
     sim = ShadowSim()
     sim.reset_pose([0, 0, 1.5], [1, 0, 0, 0], np.zeros(69))
