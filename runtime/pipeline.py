@@ -137,9 +137,10 @@ class PipelineConfig:
     start_velocity: float = 1.0
     """The moving start: an avatar put down at rest where a person was just found (speed unknown) is
     re-placed ``stages.START_SETTLE_S`` (0.3 s) later at Kin's pose with this share of Kin's least-squares
-    velocities over its last 0.33 s (``stages.start_plan``) when Kin's root moves at ``reset_balance_speed``
-    or faster: a walker caught mid-stride and put down at rest stands while the person walks off, and falls.
-    0: off."""
+    velocities over its last 0.33 s (``stages.start_plan``) when the person walks: Kin's root at
+    ``reset_balance_speed`` or faster and the feet moved against each other by ``stages.START_STEP_M``.  A
+    walker caught mid-stride and put down at rest stands while the person walks off, and falls (session 13,
+    16.03 M student, 46 test walks x 3 cameras: 153 -> 113 fall resets).  0: off."""
     teleport_distance: float = 0.5
     """A person (re)acquired farther than this (m, horizontally) from the avatar: the avatar is
     reset to them (physics modes) instead of the teacher walking over."""
