@@ -52,7 +52,7 @@ from physhmr.runtime.sources import Frame, Source, SourceError
 from physhmr.runtime.stages import (BlazePoseStage, CameraStage, CameraStageConfig, KinState, NonFiniteOutput, Pose,
                                     ReferenceState, StudentPolicy, TeacherPolicy, as_kin_state, blend_pose,
                                     check_finite, estimator_kin_factory, extrapolate, find_bundles, fixed_camera,
-                                    kin_finite, KinMotion, reset_plan, standing_pose, start_plan, student_fields)
+                                    kin_finite, KinMotion, PendingStart, reset_plan, standing_pose, student_fields)
 from physhmr.runtime.telemetry import LatencyStats, PlausibilityMeter
 from physhmr.sim import skeleton as sk
 from physhmr.sim.humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT
@@ -696,7 +696,7 @@ class Pipeline:
         self._kin: KinState | None = None
         self._kin_hist: list[tuple[float, Pose]] = []
         self._kin_motion = KinMotion()
-        self._started_t: float | None = None  # a start at rest awaiting its moving-start decision
+        self._start = PendingStart()  # a start at rest awaiting its moving-start decision
         self._kin_obj = self.kin
         self._out_blend: tuple[np.ndarray, int] | None = None  # (pre-reset qpos, ticks left)
         self._tick_index = 0
@@ -866,7 +866,7 @@ class Pipeline:
         # reference for the teacher: Kin extrapolated to t+1, standing when nobody is there
         standing = self._lost_ticks > self.cfg.no_person_ticks or not self._kin_hist
         if standing:
-            self._started_t = None
+            self._start.cancel()
             flags |= recmod.FLAG_NO_PERSON
             mode_code = recmod.MODE_CODES["standing"]
             base = self._ref_prev if self._ref_prev is not None else standing_pose(cur)
@@ -885,17 +885,13 @@ class Pipeline:
                 # (re)acquired far from the avatar: start there instead of walking over
                 t1 = tp()
                 self._reset_to(cur_ref, cur, why=f"person found {far:.2f} m from the avatar")
-                self._started_t = self._kin_motion.newest_t
+                self._start.arm(self._kin_motion.newest_t)
                 self._ref_prev = cur_ref.copy()
                 return 0.0, (tp() - t1) * 1e3, flags, mode_code, True
-            if self._started_t is not None:
-                plan = start_plan(self._kin_motion, self._started_t, self.cfg.reset_balance_speed,
-                                  self.cfg.start_velocity)
-                if not isinstance(plan, str):  # decided ("wait": not yet)
-                    self._started_t = None
-                    if plan is not None:
-                        self._moving_start(cur_ref, cur, plan)
-                        flags |= recmod.FLAG_MOVING_START
+            plan = self._start.due(self._kin_motion, self.cfg.reset_balance_speed, self.cfg.start_velocity)
+            if plan is not None:
+                self._moving_start(cur_ref, cur, plan)
+                flags |= recmod.FLAG_MOVING_START
             if self._found_ticks <= self.cfg.blend_ticks and self._ref_prev is not None:
                 w = self._found_ticks / (self.cfg.blend_ticks + 1)  # resume smoothly from standing
                 nxt = blend_pose(standing_pose(self._ref_prev), nxt, w)
@@ -947,21 +943,25 @@ class Pipeline:
             last_two = (pa, pb, tb - ta)
         plan = reset_plan(moving, self._kin_motion.speed(), last_two, self.cfg.reset_balance_speed,
                           self.cfg.reset_velocity)
-        pos = self.sim.place(target.root_pos, target.root_quat, target.hinges, lift=self.cfg.reset_lift, **plan)
+        pos = self._teleport(target, before, plan)
         lift = float(pos[2] - target.root_pos[2])
-        self._targets = self.sim.hinge_pos[0]
-        self._out_blend = (np.concatenate([before.root_pos, before.root_quat, before.hinges]), self.cfg.blend_ticks)
-        self._started_t = None
+        self._start.cancel()
         self.summary.resets += 1
         self.meter.reset()
         log.info("tick %d: %s: reset to the Kin pose (lifted %.3f m)", self._tick_index, why, lift)
 
+    def _teleport(self, target: Pose, before: Pose, plan: dict) -> np.ndarray:
+        """``ShadowSim.place`` at ``target`` with ``plan``; PD targets at the new pose; the output blends from
+        ``before`` over ``blend_ticks``.  Returns the root position used."""
+        pos = self.sim.place(target.root_pos, target.root_quat, target.hinges, lift=self.cfg.reset_lift, **plan)
+        self._targets = self.sim.hinge_pos[0]
+        self._out_blend = (np.concatenate([before.root_pos, before.root_quat, before.hinges]), self.cfg.blend_ticks)
+        return pos
+
     def _moving_start(self, target: Pose, before: Pose, plan: dict) -> None:
         """The moving start (``stages.start_plan``): re-placed at ``target`` with Kin's velocities; the
         output blends from ``before``; counted apart from the fall resets."""
-        self.sim.place(target.root_pos, target.root_quat, target.hinges, lift=self.cfg.reset_lift, **plan)
-        self._targets = self.sim.hinge_pos[0]
-        self._out_blend = (np.concatenate([before.root_pos, before.root_quat, before.hinges]), self.cfg.blend_ticks)
+        self._teleport(target, before, plan)
         self.summary.moving_starts += 1
         log.info("tick %d: moving start: re-placed at the Kin pose with %.2f m/s", self._tick_index,
                  float(np.linalg.norm(plan["root_linvel"][:2])))

@@ -403,6 +403,32 @@ def start_plan(motion: KinMotion, started_t: float, balance_speed: float, share:
     return {"balance": False, **motion.velocities(share)}
 
 
+class PendingStart:
+    """A start at rest awaiting its moving-start decision (:func:`start_plan`), for the runtime and the
+    quality harness alike: :meth:`arm` at the start, :meth:`cancel` on a fall reset or a lost person,
+    :meth:`due` once per tick."""
+
+    def __init__(self):
+        self.started_t: float | None = None
+
+    def arm(self, t: float | None) -> None:
+        self.started_t = None if t is None else float(t)
+
+    def cancel(self) -> None:
+        self.started_t = None
+
+    def due(self, motion: KinMotion, balance_speed: float, share: float) -> dict | None:
+        """``ShadowSim.place``'s keywords on the tick a moving start is decided for, else None (nothing
+        armed, still waiting, or decided against); a decision disarms it."""
+        if self.started_t is None:
+            return None
+        plan = start_plan(motion, self.started_t, balance_speed, share)
+        if isinstance(plan, str):  # "wait"
+            return None
+        self.started_t = None
+        return plan
+
+
 def reset_plan(moving: bool, speed: float | None, last_two: tuple[Pose, Pose, float] | None,
                balance_speed: float, velocity_share: float) -> dict:
     """The keywords of ``ShadowSim.place`` for a fall reset, for the runtime and the quality harness alike.

@@ -68,7 +68,7 @@ class _Sim:
     (``sim.shadow.balanced_root``).  ``resets`` counts the falls, ``starts`` the moving starts."""
 
     def __init__(self, reset_velocity: float = 0.0, balance_speed: float = 0.0, start_velocity: float = 0.0):
-        from physhmr.runtime.stages import KinMotion
+        from physhmr.runtime.stages import KinMotion, PendingStart
         from physhmr.sim.shadow import ShadowSim
 
         self.sim = ShadowSim()
@@ -79,7 +79,7 @@ class _Sim:
         self.start_velocity = start_velocity
         self._hist: list = []  # the last two Kin frames with distinct timestamps (the runtime's _kin_hist)
         self._motion = KinMotion()
-        self._started_t: float | None = None  # a start at rest awaiting its moving-start decision
+        self._start = PendingStart()  # a start at rest awaiting its moving-start decision
 
     def _see(self, k) -> None:
         from physhmr.runtime.stages import Pose
@@ -98,24 +98,17 @@ class _Sim:
             last_two = (a, b, b.timestamp - a.timestamp)
         plan = reset_plan(moving, self._motion.speed(), last_two, self.balance_speed, self.reset_velocity)
         self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
-        self._started_t = None
+        self._start.cancel()
 
     def start(self, k) -> None:
         """The clip's first start (the runtime's acquisition far from the avatar)."""
         self.reset_to(k, moving=False)
-        self._started_t = float(k.timestamp)
+        self._start.arm(k.timestamp)
 
     def observe(self, k) -> None:
         """Once per tick, before the policy reads the state: Kin's estimate in, and the moving start."""
-        from physhmr.runtime.stages import start_plan
-
         self._see(k)
-        if self._started_t is None:
-            return
-        plan = start_plan(self._motion, self._started_t, self.balance_speed, self.start_velocity)
-        if isinstance(plan, str):  # "wait"
-            return
-        self._started_t = None
+        plan = self._start.due(self._motion, self.balance_speed, self.start_velocity)
         if plan is not None:
             self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
             self.starts += 1
