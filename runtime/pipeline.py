@@ -52,7 +52,8 @@ from physhmr.runtime.sources import Frame, Source, SourceError
 from physhmr.runtime.stages import (BlazePoseStage, CameraStage, CameraStageConfig, KinState, NonFiniteOutput, Pose,
                                     ReferenceState, StudentPolicy, TeacherPolicy, as_kin_state, blend_pose,
                                     check_finite, estimator_kin_factory, extrapolate, find_bundles, fixed_camera,
-                                    kin_finite, KinMotion, PendingStart, reset_plan, standing_pose, student_fields)
+                                    kin_finite, FALL_HEAD_DROP_M, FALL_HEAD_TICKS, FallWatch, KinMotion, PendingStart,
+                                    reset_plan, standing_pose, student_fields)
 from physhmr.runtime.telemetry import LatencyStats, PlausibilityMeter
 from physhmr.sim import skeleton as sk
 from physhmr.sim.humanoid import HINGE_QPOS, ROOT_POS, ROOT_QUAT
@@ -141,6 +142,14 @@ class PipelineConfig:
     ``reset_balance_speed`` or faster and the feet moved against each other by ``stages.START_STEP_M``.  A
     walker caught mid-stride and put down at rest stands while the person walks off, and falls (session 13,
     16.03 M student, 46 test walks x 3 cameras: 153 -> 113 fall resets).  0: off."""
+    fall_head_drop: float = FALL_HEAD_DROP_M
+    """The early fall test (``stages.FallWatch``): a tracked avatar whose head is this far (m) below the head
+    of Kin's pose for ``fall_head_ticks`` ticks in a row is reset as fallen then, not ~20 ticks later when it
+    lies on the floor (head below 0.55 m: ``sim.shadow.FallConfig``); Kin's own head low (a bow, a squat) is
+    no fall.  Session 14, committed student, 3 cameras per test clip: walks MPJPE 115.1 -> 102.6 mm (fall
+    resets 104 -> 117), gestures 66.3 -> 62.9 (34 -> 42).  0: off."""
+    fall_head_ticks: int = FALL_HEAD_TICKS
+    """Consecutive ticks the early fall test must hold."""
     teleport_distance: float = 0.5
     """A person (re)acquired farther than this (m, horizontally) from the avatar: the avatar is
     reset to them (physics modes) instead of the teacher walking over."""
@@ -318,6 +327,8 @@ class RunSummary:
     nan_skipped: int = 0
     resets: int = 0
     moving_starts: int = 0
+    early_falls: int = 0
+    """Of the resets: those the early fall test (``stages.FallWatch``) made."""
     diverged: int = 0
     camera: str = ""
     end_reason: str = ""
@@ -340,7 +351,8 @@ class RunSummary:
                  f"  tick p50 {lat.get('p50', float('nan')):.2f} ms p99 {lat.get('p99', float('nan')):.2f} ms"
                  + (f"; capture->command p50 {c2c['p50']:.1f} ms p99 {c2c['p99']:.1f} ms" if c2c else ""),
                  f"  drops: capture {self.drops_capture}, pose {self.drops_pose}, render {self.drops_render}; "
-                 f"overruns {self.overruns}; NaN-skipped {self.nan_skipped}; resets {self.resets}"]
+                 f"overruns {self.overruns}; NaN-skipped {self.nan_skipped}; resets {self.resets}"
+                 + (f" ({self.early_falls} by the early fall test)" if self.early_falls else "")]
         if pl:
             lines.append(f"  plausibility: foot sliding {pl['fs_mm']:.2f} mm/frame, foot height var "
                          f"{pl['hv_mm2']:.2f} mm², penetration {pl['pen_mm']:.2f} mm")
@@ -361,6 +373,9 @@ class Pipeline:
         self.cfg = cfg = config or PipelineConfig()
         if cfg.mode not in MODES:
             raise PipelineError(f"mode {cfg.mode!r}: expected one of {', '.join(MODES)}")
+        if not (cfg.fall_head_drop >= 0.0 and int(cfg.fall_head_ticks) >= 1):
+            raise PipelineError(f"fall_head_drop {cfg.fall_head_drop!r} / fall_head_ticks {cfg.fall_head_ticks!r}: "
+                                "expected metres >= 0 (0: off) and ticks >= 1")
         self.opened = opened
         self.source = opened.source
         self.fps = PHYSICS_SPEC.control_hz
@@ -697,6 +712,7 @@ class Pipeline:
         self._kin_hist: list[tuple[float, Pose]] = []
         self._kin_motion = KinMotion()
         self._start = PendingStart()  # a start at rest awaiting its moving-start decision
+        self._fall_watch = FallWatch(self.cfg.fall_head_drop, self.cfg.fall_head_ticks)
         self._kin_obj = self.kin
         self._out_blend: tuple[np.ndarray, int] | None = None  # (pre-reset qpos, ticks left)
         self._tick_index = 0
@@ -867,6 +883,7 @@ class Pipeline:
         standing = self._lost_ticks > self.cfg.no_person_ticks or not self._kin_hist
         if standing:
             self._start.cancel()
+            self._fall_watch.clear()
             flags |= recmod.FLAG_NO_PERSON
             mode_code = recmod.MODE_CODES["standing"]
             base = self._ref_prev if self._ref_prev is not None else standing_pose(cur)
@@ -925,11 +942,19 @@ class Pipeline:
         self._targets = targets
         diverged = self.sim.step1(targets)
         reset = False
-        if diverged or bool(self.sim.fallen()[0]):
+        falling = False
+        if not (diverged or bool(self.sim.fallen()[0])) and not standing:
+            falling = self._fall_watch.update(self.sim.body_pos[0], cur_ref)
+        if diverged or falling or bool(self.sim.fallen()[0]):
             if diverged:
                 flags |= recmod.FLAG_DIVERGED
                 self.summary.diverged += 1
-            self._reset_to(nxt if not standing else standing_pose(cur), cur, moving=not standing)
+            if falling:
+                flags |= recmod.FLAG_FALLING
+                self.summary.early_falls += 1
+            why = (f"falling (head {self._fall_watch.drop:.2f} m or more below Kin's for "
+                   f"{self._fall_watch.ticks} ticks)") if falling else "fall/divergence"
+            self._reset_to(nxt if not standing else standing_pose(cur), cur, why=why, moving=not standing)
             reset = True
         return t_pol, (tp() - t1) * 1e3, flags, mode_code, reset
 
@@ -946,6 +971,7 @@ class Pipeline:
         pos = self._teleport(target, before, plan)
         lift = float(pos[2] - target.root_pos[2])
         self._start.cancel()
+        self._fall_watch.clear()
         self.summary.resets += 1
         self.meter.reset()
         log.info("tick %d: %s: reset to the Kin pose (lifted %.3f m)", self._tick_index, why, lift)
@@ -962,6 +988,7 @@ class Pipeline:
         """The moving start (``stages.start_plan``): re-placed at ``target`` with Kin's velocities; the
         output blends from ``before``; counted apart from the fall resets."""
         self._teleport(target, before, plan)
+        self._fall_watch.clear()
         self.summary.moving_starts += 1
         log.info("tick %d: moving start: re-placed at the Kin pose with %.2f m/s", self._tick_index,
                  float(np.linalg.norm(plan["root_linvel"][:2])))

@@ -78,9 +78,10 @@ FLAG_BLENDING = 8          # output blended after a reset
 FLAG_CAMERA_PENDING = 16   # static camera estimate not ready yet
 FLAG_DIVERGED = 32         # MuJoCo reported an unstable step
 FLAG_MOVING_START = 64     # the moving start: re-placed at the Kin pose with Kin's velocities
+FLAG_FALLING = 128         # the reset came from the early fall test (head far below Kin's: stages.FallWatch)
 FLAG_NAMES = {FLAG_NAN_SKIPPED: "nan_skipped", FLAG_RESET: "reset", FLAG_NO_PERSON: "no_person",
               FLAG_BLENDING: "blending", FLAG_CAMERA_PENDING: "camera_pending", FLAG_DIVERGED: "diverged",
-              FLAG_MOVING_START: "moving_start"}
+              FLAG_MOVING_START: "moving_start", FLAG_FALLING: "falling"}
 
 
 class RecordingError(ValueError):

@@ -342,12 +342,8 @@ class KinMotion:
         Kin's root moves both (a standing person: under 0.13 m in 90 % of the test gestures' starts)."""
         if len(self._poses) < 2:
             return 0.0
-        global _FK
-        if _FK is None:
-            from physhmr.sim.motion import Kinematics
-            _FK = Kinematics()
-        bpos, _, _ = _FK(np.stack([p.root_pos for p in self._poses]), np.stack([p.root_quat for p in self._poses]),
-                         np.stack([p.hinges for p in self._poses]))
+        bpos, _, _ = _kinematics()(np.stack([p.root_pos for p in self._poses]),
+                                   np.stack([p.root_quat for p in self._poses]), np.stack([p.hinges for p in self._poses]))
         d = bpos[:, sk.BODY_INDEX["L_Ankle"], :2] - bpos[:, sk.BODY_INDEX["R_Ankle"], :2]
         return float(np.linalg.norm(d - d[0], axis=1).max())
 
@@ -376,6 +372,15 @@ def _cap(v: np.ndarray, m: float) -> np.ndarray:
 
 
 _FK = None  # sim.motion.Kinematics, made on first use
+
+
+def _kinematics():
+    """The module's one ``sim.motion.Kinematics`` (FK of reference poses), made on first use."""
+    global _FK
+    if _FK is None:
+        from physhmr.sim.motion import Kinematics
+        _FK = Kinematics()
+    return _FK
 
 START_SETTLE_S = 0.3
 """s: how long after a start at rest (just acquired, speed unknown) the moving start decides."""
@@ -427,6 +432,51 @@ class PendingStart:
             return None
         self.started_t = None
         return plan
+
+
+FALL_HEAD_DROP_M = 0.25
+"""m: the early fall test's margin (:class:`FallWatch`): the avatar's head this far below the head of Kin's
+pose."""
+FALL_HEAD_TICKS = 2
+"""Consecutive control ticks the early fall test must hold."""
+
+
+class FallWatch:
+    """The early fall test, for the runtime and the quality harness alike: the avatar is falling when its
+    head is ``drop`` m or more below the head of Kin's pose (FK) for ``ticks`` consecutive control ticks.
+    ``ShadowSim.fallen`` (head below 0.55 m or pelvis below 0.3 m) holds only once the avatar lies on the
+    floor, ~20 ticks after it began to go down (session 14, committed student, 46 test walks: the mean
+    root-relative body error rises from ~130 mm 24 ticks before that test to 440 mm on its last ticks);
+    relative to Kin a bow or a squat the person makes is no fall.  ``drop`` 0: off.  :meth:`clear` after any
+    re-placement or while nobody is tracked."""
+
+    def __init__(self, drop: float = FALL_HEAD_DROP_M, ticks: int = FALL_HEAD_TICKS):
+        if drop < 0 or ticks < 1:
+            raise ValueError(f"FallWatch: drop must be >= 0 and ticks >= 1, got drop={drop}, ticks={ticks}")
+        self.drop = float(drop)
+        self.ticks = int(ticks)
+        self.count = 0
+
+    def clear(self) -> None:
+        self.count = 0
+
+    @staticmethod
+    def head_drop(sim_body_pos: np.ndarray, ref: Pose) -> float:
+        """How far (m) the avatar's head (``sim_body_pos`` (24, 3)) is below the head of ``ref``'s FK."""
+        bpos, _, _ = _kinematics()(np.asarray(ref.root_pos, np.float64)[None],
+                                   np.asarray(ref.root_quat, np.float64)[None], np.asarray(ref.hinges, np.float64)[None])
+        head = sk.BODY_INDEX["Head"]
+        return float(bpos[0, head, 2] - np.asarray(sim_body_pos)[head, 2])
+
+    def update(self, sim_body_pos: np.ndarray, ref: Pose) -> bool:
+        """One tick after the step: True once the test has held ``ticks`` ticks in a row (then cleared)."""
+        if self.drop <= 0.0:
+            return False
+        self.count = self.count + 1 if self.head_drop(sim_body_pos, ref) >= self.drop else 0
+        if self.count >= self.ticks:
+            self.count = 0
+            return True
+        return False
 
 
 def reset_plan(moving: bool, speed: float | None, last_two: tuple[Pose, Pose, float] | None,

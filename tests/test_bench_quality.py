@@ -104,3 +104,30 @@ def test_several_camera_seeds_pool_one_run_per_clip_and_seed(tmp_path):
     assert s["mpjpe_all_se"] == pytest.approx(abs(kin[0]["mpjpe"] - kin[1]["mpjpe"]) / 2)
     B.write_outputs(B.summarise(rows), rows, tmp_path, "two seeds")
     assert "Wilson" in (tmp_path / "table.md").read_text()
+
+
+def test_harness_sim_uses_the_runtimes_early_fall_test():
+    from types import SimpleNamespace
+
+    from physhmr.sim import skeleton as sk
+    from physhmr.training.bench_policies import _Sim
+
+    stand = procedural.stand(0.5)
+    buckled = stand.hinges[0].copy()
+    for name in ("L_Hip_x", "R_Hip_x", "L_Knee_x", "R_Knee_x"):
+        buckled[sk.HINGE_NAMES.index(name)] = -1.5
+    first = {}
+    for drop in (0.3, 0.0):
+        s = _Sim(fall_head_drop=drop)
+        k0 = SimpleNamespace(root_pos=stand.root_pos[0], root_quat=stand.root_quat[0], hinges=stand.hinges[0],
+                             timestamp=0.0)
+        s.start(k0)
+        for t in range(1, 90):
+            k = SimpleNamespace(**{**k0.__dict__, "timestamp": t / 30.0})  # Kin: the person stands
+            s.observe(k)
+            s.step(buckled, k)  # the avatar's legs buckle
+            if s.resets:
+                first[drop] = t
+                break
+        assert s.resets == 1 and s.early == (1 if drop else 0)
+    assert first[0.3] < first[0.0]  # caught on the way down, not once on the floor

@@ -325,6 +325,10 @@ def test_bad_inputs_name_themselves(tmp_path, wave):
     with pytest.raises(PipelineError, match="not a physhmr run recording"):
         open_source(str(tmp_path / "bad.npz"), cfg)
     opened, _ = synthetic(wave)
+    with pytest.raises(PipelineError, match="fall_head_drop -0.1 / fall_head_ticks 2"):
+        Pipeline(opened, PipelineConfig(mode="track", fall_head_drop=-0.1, progress=False))
+    with pytest.raises(PipelineError, match="fall_head_ticks 0"):
+        Pipeline(opened, PipelineConfig(mode="track", fall_head_ticks=0, progress=False))
     with pytest.raises(PipelineError, match="bundle .*none: not a folder"):
         Pipeline(opened, PipelineConfig(mode="track", teacher=str(tmp_path / "none"), progress=False))
     with pytest.raises(PipelineError, match="bundle .*no manifest.json"):
@@ -561,3 +565,65 @@ def test_walker_found_far_away_gets_a_moving_start(tmp_path, teacher0):
     still = procedural.wave(1.5).with_root_offset([2.0, 1.0, 0.0])
     opened, _ = synthetic(still)
     assert _run(opened, mode="track", teacher=str(teacher0), start_velocity=1.0).moving_starts == 0
+
+
+def test_fall_watch_needs_the_head_far_below_kins_for_consecutive_ticks():
+    from physhmr.runtime.stages import FallWatch, Pose
+    from physhmr.sim.motion import Kinematics
+
+    stand = procedural.stand(0.2)
+    fk = Kinematics()
+    head = sk.BODY_INDEX["Head"]
+
+    def pose(c, i):
+        return Pose(c.root_pos[i], c.root_quat[i], c.hinges[i])
+
+    def bodies(c, i):
+        return fk(c.root_pos[i:i + 1], c.root_quat[i:i + 1], c.hinges[i:i + 1])[0][0]
+
+    up = bodies(stand, 0)
+    assert FallWatch.head_drop(up, pose(stand, 0)) == pytest.approx(0.0, abs=1e-9)
+    low = up.copy()
+    low[:, 2] -= 0.35  # the avatar 0.35 m lower than Kin's standing pose
+    w = FallWatch(0.3, 2)
+    assert not w.update(low, pose(stand, 0))  # one tick is not enough
+    assert not w.update(up, pose(stand, 0))  # and the count starts over
+    assert not w.update(low, pose(stand, 0))
+    assert w.update(low, pose(stand, 0))  # two in a row
+    assert w.count == 0
+    # the person bows deeply (Kin's head low): an avatar bowing with them is no fall
+    bowed = pose(stand, 0)
+    bowed.hinges = bowed.hinges.copy()
+    for name in ("Torso_y", "Spine_y", "Chest_y"):
+        bowed.hinges[sk.HINGE_NAMES.index(name)] = 0.5
+    deep = fk(bowed.root_pos[None], bowed.root_quat[None], bowed.hinges[None])[0][0]
+    assert up[head, 2] - deep[head, 2] > 0.3
+    w2 = FallWatch(0.3, 1)
+    assert not any(w2.update(deep, bowed) for _ in range(5))
+    assert w2.update(low, pose(stand, 0))
+    off = FallWatch(0.0)
+    assert not any(off.update(low, pose(stand, 0)) for _ in range(5))
+    with pytest.raises(ValueError, match="drop"):
+        FallWatch(-0.1)
+    with pytest.raises(ValueError, match="ticks"):
+        FallWatch(0.3, 0)
+
+
+def test_early_fall_test_resets_a_collapsing_avatar_before_it_lies_on_the_floor(tmp_path, wave):
+    bias = np.zeros(sk.NUM_HINGES)
+    for name in ("L_Hip_x", "R_Hip_x", "L_Knee_x", "R_Knee_x"):
+        bias[sk.HINGE_NAMES.index(name)] = -1.0
+    bundle = make_teacher_bundle(tmp_path / "buckle", bias=bias, multiplier=1.0)  # the legs buckle: it goes down
+    first, s, rec = {}, {}, {}
+    for drop in (0.3, 0.0):
+        opened, _ = synthetic(wave)
+        s[drop] = _run(opened, mode="track", teacher=str(bundle), record=str(tmp_path / f"r{drop}.npz"),
+                       fall_head_drop=drop)
+        rec[drop] = load_recording(tmp_path / f"r{drop}.npz")
+        first[drop] = int(np.nonzero(rec[drop]["flags"] & recmod.FLAG_RESET)[0][0])
+    assert s[0.3].early_falls >= 1 and s[0.0].early_falls == 0
+    assert not (rec[0.0]["flags"] & recmod.FLAG_FALLING).any()
+    flagged = np.nonzero(rec[0.3]["flags"] & recmod.FLAG_FALLING)[0]
+    assert len(flagged) == s[0.3].early_falls and (rec[0.3]["flags"][flagged] & recmod.FLAG_RESET).all()
+    assert first[0.3] < first[0.0]  # caught on the way down, not once on the floor
+    assert "early fall test" in s[0.3].describe()

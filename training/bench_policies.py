@@ -14,7 +14,8 @@ Both run the runtime's own pieces on one :class:`~physhmr.sim.shadow.ShadowSim` 
   the received frames, delay and drops as the runtime sees them).
 
 The humanoid starts at Kin's first estimate (at rest; a moving person's start is re-placed with Kin's
-velocities 0.3 s later: the runtime's moving start); when it falls (``ShadowSim.fallen``) it is reset to
+velocities 0.3 s later: the runtime's moving start); when it falls (``ShadowSim.fallen``, or earlier the
+runtime's early fall test ``runtime.stages.FallWatch`` when ``ctx.fall_head_drop`` is set) it is reset to
 the current Kin pose, as the runtime does, and the reset is counted.  Output: the simulated bodies (T, 24, 3).
 """
 
@@ -65,10 +66,13 @@ class _Sim:
     ``start_velocity`` of Kin's velocities when Kin's root moves at ``balance_speed`` or faster); a fall
     reset keeps ``reset_velocity`` of Kin's velocity between its last two distinct estimates
     (``runtime.stages.reset_velocities``) or, slower than ``balance_speed``, is tipped over its feet at rest
-    (``sim.shadow.balanced_root``).  ``resets`` counts the falls, ``starts`` the moving starts."""
+    (``sim.shadow.balanced_root``).  A fall is ``ShadowSim.fallen`` or, ``fall_head_drop`` > 0, the early
+    fall test (``runtime.stages.FallWatch``).  ``resets`` counts the falls (``early`` those of the early
+    test), ``starts`` the moving starts."""
 
-    def __init__(self, reset_velocity: float = 0.0, balance_speed: float = 0.0, start_velocity: float = 0.0):
-        from physhmr.runtime.stages import KinMotion, PendingStart
+    def __init__(self, reset_velocity: float = 0.0, balance_speed: float = 0.0, start_velocity: float = 0.0,
+                 fall_head_drop: float = 0.0):
+        from physhmr.runtime.stages import FallWatch, KinMotion, PendingStart
         from physhmr.sim.shadow import ShadowSim
 
         self.sim = ShadowSim()
@@ -80,6 +84,8 @@ class _Sim:
         self._hist: list = []  # the last two Kin frames with distinct timestamps (the runtime's _kin_hist)
         self._motion = KinMotion()
         self._start = PendingStart()  # a start at rest awaiting its moving-start decision
+        self._watch = FallWatch(fall_head_drop)  # the early fall test
+        self.early = 0  # of the resets: the early fall test's
 
     def _see(self, k) -> None:
         from physhmr.runtime.stages import Pose
@@ -99,6 +105,7 @@ class _Sim:
         plan = reset_plan(moving, self._motion.speed(), last_two, self.balance_speed, self.reset_velocity)
         self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
         self._start.cancel()
+        self._watch.clear()
 
     def start(self, k) -> None:
         """The clip's first start (the runtime's acquisition far from the avatar)."""
@@ -111,20 +118,26 @@ class _Sim:
         plan = self._start.due(self._motion, self.balance_speed, self.start_velocity)
         if plan is not None:
             self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
+            self._watch.clear()
             self.starts += 1
 
     def step(self, targets, k) -> np.ndarray:
+        from physhmr.runtime.stages import Pose
+
         self._see(k)
         diverged = self.sim.step1(targets)
-        if diverged or bool(self.sim.fallen()[0]):
+        down = diverged or bool(self.sim.fallen()[0])
+        falling = not down and self._watch.update(self.sim.body_pos[0], Pose(k.root_pos, k.root_quat, k.hinges))
+        if down or falling:
             self.reset_to(k, moving=True)
             self.resets += 1
+            self.early += int(falling)
         return self.sim.body_pos[0].copy()
 
 
 def _sim_for(ctx) -> _Sim:
     return _Sim(getattr(ctx, "reset_velocity", 0.0), getattr(ctx, "reset_balance_speed", 0.0),
-                getattr(ctx, "start_velocity", 0.0))
+                getattr(ctx, "start_velocity", 0.0), getattr(ctx, "fall_head_drop", 0.0))
 
 
 def track_method(ctx, teacher: str | Path | None = None) -> Callable:
@@ -151,6 +164,7 @@ def track_method(ctx, teacher: str | Path | None = None) -> Callable:
             prev = cur
         run.resets = getattr(run, "resets", 0) + s.resets
         run.starts = getattr(run, "starts", 0) + s.starts
+        run.early = getattr(run, "early", 0) + s.early
         return out
 
     return run
@@ -196,6 +210,7 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
             out[t] = s.step(policy.targets_from_obs(obs), k)
         run.resets = getattr(run, "resets", 0) + s.resets
         run.starts = getattr(run, "starts", 0) + s.starts
+        run.early = getattr(run, "early", 0) + s.early
         return out
 
     return run
@@ -229,7 +244,7 @@ def recording_metrics(path: str | Path) -> dict:
 def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: str | Path | None = None,
                 student: str | Path | None = None, max_frames: int = 0,
                 reset_velocity: float | None = None, reset_balance_speed: float | None = None,
-                start_velocity: float | None = None) -> list[dict]:
+                start_velocity: float | None = None, fall_head_drop: float | None = None) -> list[dict]:
     """``video`` through the whole runtime once per mode (BlazePose runs once: the kinematic run's
     recording is replayed for the others); per mode the fall resets and :func:`recording_metrics`."""
     from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
@@ -249,11 +264,14 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
             cfg.reset_balance_speed = reset_balance_speed
         if start_velocity is not None:
             cfg.start_velocity = start_velocity
+        if fall_head_drop is not None:
+            cfg.fall_head_drop = fall_head_drop
         src = open_source(str(first or video), cfg)
         s = Pipeline(src, cfg).run()
         if first is None:
             first = rec
-        rows.append({"mode": s.mode, "ticks_total": s.ticks, "resets": s.resets, "moving_starts": s.moving_starts,
+        rows.append({"mode": s.mode, "ticks_total": s.ticks, "resets": s.resets, "early_falls": s.early_falls,
+                     "moving_starts": s.moving_starts,
                      "diverged": s.diverged,
                      "nan_skipped": s.nan_skipped, **recording_metrics(rec)})
     return rows

@@ -61,6 +61,8 @@ class Context:
     """Physics rows: share of Kin's velocity a fall reset starts with (the runtime's ``reset_velocity``)."""
     start_velocity: float = 0.0
     """Physics rows: share of Kin's velocities the moving start gives (the runtime's ``start_velocity``; 0: none)."""
+    fall_head_drop: float = 0.0
+    """Physics rows: the early fall test's margin (m; the runtime's ``fall_head_drop``, ``stages.FallWatch``; 0: off)."""
 
 
 def _pose_frames(stream, t: int) -> SimpleNamespace:
@@ -186,15 +188,17 @@ def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int | Se
             name = f"{name}#{seed}"
         st = make_stream(clip, rng, noise=noise, name=name)
         gt = clip.body_pos
-        rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps), "resets": 0, "moving_starts": 0})
+        rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps), "resets": 0, "moving_starts": 0,
+                     "early_falls": 0})
         for m, run in runners.items():
             t0 = time.perf_counter()
-            before, starts = getattr(run, "resets", 0), getattr(run, "starts", 0)
+            before, starts, early = getattr(run, "resets", 0), getattr(run, "starts", 0), getattr(run, "early", 0)
             pred = run(st)
             timing[m] += time.perf_counter() - t0
             rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps),
                          "resets": getattr(run, "resets", 0) - before,  # physics rows: fall resets
-                         "moving_starts": getattr(run, "starts", 0) - starts})
+                         "moving_starts": getattr(run, "starts", 0) - starts,
+                         "early_falls": getattr(run, "early", 0) - early})
     frames = len(seeds) * sum(len(c) for _, c in clips)
     return rows, {m: 1000 * timing[m] / max(frames, 1) for m in methods}
 
@@ -231,6 +235,7 @@ def summarise(rows: list[dict]) -> list[dict]:
         row["resets"] = int(sum(r.get("resets", 0) for r in mine))
         row["fell_pct"] = 100 * float(np.mean([r.get("resets", 0) > 0 for r in mine]))
         row["moving_starts"] = int(sum(r.get("moving_starts", 0) for r in mine))
+        row["early_falls"] = int(sum(r.get("early_falls", 0) for r in mine))
         k = sum(bool(r["success_pa100"]) for r in mine)
         row["sr_pa100_lo"], row["sr_pa100_hi"] = wilson_interval(k, len(mine))
         mp = np.array([r["mpjpe"] for r in mine], np.float64)
@@ -261,12 +266,13 @@ def write_outputs(summary: list[dict], rows: list[dict], out: Path, title: str, 
         lines.append(f"| {r['method']} | {r['sr_pa100']:.1f} | {r['sr_pa50_all']:.1f} | " + " | ".join(cells) + " |")
     lines += ["", "Means over all clips, successes or not (physics rows: fall resets to Kin counted; SR with its 95 % "
               "Wilson interval, MPJPE +- its standard error over the clips):", "",
-              "| method | resets | clips with a reset (%) | moving starts | SR PA<100 (%) [95 %] | "
+              "| method | resets | of them early | clips with a reset (%) | moving starts | SR PA<100 (%) [95 %] | "
               + " | ".join(f"{c.upper()} ({M.METRIC_UNITS[c]})" for c in cols) + " |",
-              "|" + "---|" * (5 + len(cols))]
+              "|" + "---|" * (6 + len(cols))]
     for r in summary:
         cells = [f"{r[c + '_all']:.1f}" + (f" ± {r['mpjpe_all_se']:.1f}" if c == "mpjpe" else "") for c in cols]
-        lines.append(f"| {r['method']} | {r.get('resets', 0)} | {r['fell_pct']:.1f} | {r.get('moving_starts', 0)} | "
+        lines.append(f"| {r['method']} | {r.get('resets', 0)} | {r.get('early_falls', 0)} | {r['fell_pct']:.1f} | "
+                     f"{r.get('moving_starts', 0)} | "
                      f"{r['sr_pa100']:.1f} "
                      f"[{r['sr_pa100_lo']:.0f}-{r['sr_pa100_hi']:.0f}] | " + " | ".join(cells) + " |")
     if extra:
@@ -375,6 +381,10 @@ def _run_cli(args) -> int:
         args.reset_balance_speed = PipelineConfig().reset_balance_speed
     if args.start_velocity is None:
         args.start_velocity = PipelineConfig().start_velocity
+    if args.fall_head_drop is None:
+        args.fall_head_drop = PipelineConfig().fall_head_drop
+    if not 0.0 <= args.fall_head_drop <= 2.0:
+        raise SystemExit(f"--fall-head-drop {args.fall_head_drop}: expected metres in [0, 2]")
     for flag, v in (("--reset-velocity", args.reset_velocity), ("--start-velocity", args.start_velocity)):
         if not 0.0 <= v <= 1.5:
             raise SystemExit(f"{flag} {v}: expected a share in [0, 1.5]")
@@ -383,7 +393,7 @@ def _run_cli(args) -> int:
     enc = Path(args.encoder) if args.encoder else DEFAULT_ENCODER
     ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg,
                   Path(args.teacher) if args.teacher else None, Path(args.student) if args.student else None,
-                  args.reset_balance_speed, args.reset_velocity, args.start_velocity)
+                  args.reset_balance_speed, args.reset_velocity, args.start_velocity, args.fall_head_drop)
     out = Path(args.out)
     if args.video and args.video_modes:
         from .bench_policies import video_modes
@@ -392,7 +402,7 @@ def _run_cli(args) -> int:
             raise SystemExit(f"video not found: {video}")
         rows = video_modes(video, out, [m for m in args.video_modes.split(",") if m], args.teacher, args.student,
                            reset_velocity=args.reset_velocity, reset_balance_speed=args.reset_balance_speed,
-                           start_velocity=args.start_velocity)
+                           start_velocity=args.start_velocity, fall_head_drop=args.fall_head_drop)
         cols = ["ticks", "resets", "reprojection_px", "fs", "hv", "penetration", "jitter"]
         lines = [f"# {video.name} through the whole pipeline, per mode (no ground truth)", "",
                  "| mode | " + " | ".join(cols) + " |", "|" + "---|" * (1 + len(cols))]
@@ -476,6 +486,9 @@ def register(sub) -> None:
     q.add_argument("--start-velocity", type=float, default=None,
                    help="physics rows: share of Kin's velocities a moving start gives, 0.3 s after the start at rest "
                         "(default: the runtime's, PipelineConfig.start_velocity; 0: none)")
+    q.add_argument("--fall-head-drop", type=float, default=None,
+                   help="physics rows: the early fall test -- reset when the avatar's head is this far (m) below "
+                        "Kin's for 2 ticks (default: the runtime's, PipelineConfig.fall_head_drop; 0: off)")
     q.add_argument("--out", default="runs/bench_quality")
     q.set_defaults(func=_run_cli)
 
