@@ -146,8 +146,8 @@ class PipelineConfig:
     """The early fall test (``stages.FallWatch``): a tracked avatar whose head is this far (m) below the head
     of Kin's pose for ``fall_head_ticks`` ticks in a row is reset as fallen then, not ~20 ticks later when it
     lies on the floor (head below 0.55 m: ``sim.shadow.FallConfig``); Kin's own head low (a bow, a squat) is
-    no fall.  Session 14, committed student, 3 cameras per test clip: walks MPJPE 115.1 -> 102.6 mm (fall
-    resets 104 -> 117), gestures 66.3 -> 62.9 (34 -> 42).  0: off."""
+    no fall.  Session 14, 25.65 M student, 3 cameras per test clip: walks MPJPE 115.1 -> 100.0 mm (fall
+    resets 104 -> 115), gestures 66.3 -> 62.4 (34 -> 43).  0: off."""
     fall_head_ticks: int = FALL_HEAD_TICKS
     """Consecutive ticks the early fall test must hold."""
     teleport_distance: float = 0.5

@@ -445,7 +445,7 @@ class FallWatch:
     """The early fall test, for the runtime and the quality harness alike: the avatar is falling when its
     head is ``drop`` m or more below the head of Kin's pose (FK) for ``ticks`` consecutive control ticks.
     ``ShadowSim.fallen`` (head below 0.55 m or pelvis below 0.3 m) holds only once the avatar lies on the
-    floor, ~20 ticks after it began to go down (session 14, committed student, 46 test walks: the mean
+    floor, ~20 ticks after it began to go down (session 14, 25.65 M student, 46 test walks: the mean
     root-relative body error rises from ~130 mm 24 ticks before that test to 440 mm on its last ticks);
     relative to Kin a bow or a squat the person makes is no fall.  ``drop`` 0: off.  :meth:`clear` after any
     re-placement or while nobody is tracked."""

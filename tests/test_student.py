@@ -119,6 +119,21 @@ def test_newest_at_or_before():
     np.testing.assert_array_equal(newest_at_or_before(ok, 0), [0, 0, 2, 3, 3, 3, 6])
 
 
+def test_stream_delay_setting_reaches_the_streams():
+    from physhmr.training.student import _stream_noise
+    from physhmr.training.student_streams import newest_at_or_before
+    from physhmr.training.synthetic import make_stream
+
+    clip = procedural.walk(1.0)
+    st = make_stream(clip, np.random.default_rng(0), noise=_stream_noise([-1, -1]))
+    assert st.delay == -1
+    # a negative delay: the frame after the simulation's tick (the last frame holds at the end)
+    np.testing.assert_array_equal(newest_at_or_before(np.ones(5, bool), -1), [1, 2, 3, 4, 4])
+    assert make_stream(clip, np.random.default_rng(0), noise=_stream_noise([1, 2])).delay in (1, 2)
+    with pytest.raises(ValueError, match=r"student.stream_delay_ticks \[2, 1\]"):
+        _stream_noise([2, 1])
+
+
 @needs_encoder
 def test_stream_cache_equals_the_streaming_encoder():
     """The cached per-tick encoder outputs equal stepping the encoder frame by frame as the pipeline does."""

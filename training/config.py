@@ -269,6 +269,13 @@ class StudentSettings:
     """Seed of the streams (the encoder's data used 1 and 1001, the benchmark 90210)."""
     max_streams: int = 2048
     """Streams kept in memory (least recently used dropped)."""
+    stream_delay_ticks: list[int] = field(default_factory=lambda: [1, 2])
+    """The training streams' observation delay (ticks, drawn per stream from [lo, hi]; ``synthetic.Noise``):
+    the student sees the newest frame <= t - delay while its target is the teacher's for the reference at
+    t + 1.  The runtime's real delay is 1-2 ticks; a smaller (or negative: frames ahead of the simulation)
+    training delay makes the student act on the frame its target comes from and lag the person by the
+    difference at run time (session 14: the teacher given the true next frame falls in 11 % of the test
+    walks, given its constant-velocity extrapolation -- what a causal policy has -- in 30 %)."""
     termination_distance: float = 0.5
     """Early termination distance (m) for the student (the teacher's is env.termination_distance)."""
     runtime_reset: float = 0.0

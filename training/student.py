@@ -67,6 +67,17 @@ def phase_at(iteration: int, cfg) -> str:
     return "ppo"
 
 
+def _stream_noise(delay_ticks) -> "Noise":
+    """The training streams' noise: the fitted detector model and ``student.stream_delay_ticks``."""
+    from .noise_model import NoiseModel
+    from .synthetic import Noise
+
+    lo, hi = (int(x) for x in delay_ticks)
+    if not -3 <= lo <= hi <= 5:
+        raise ValueError(f"student.stream_delay_ticks {list(delay_ticks)}: expected [lo, hi] with -3 <= lo <= hi <= 5")
+    return Noise(model=NoiseModel.load(), delay_ticks=(lo, hi))
+
+
 def distill_loss(mean: torch.Tensor, teacher_target: torch.Tensor) -> torch.Tensor:
     """mean over hinges and samples of (offset + scale · μ − target)² (rad²)."""
     return ((OFFSET + SCALE * mean - teacher_target) ** 2).mean()
@@ -108,7 +119,8 @@ class StudentRunner(RunnerBase):
         self.encoder = encoder or CausalEncoder(enc_dir)
         self.encoder_dir = enc_dir
         self.streams = StreamCache(self.clips, self.encoder, cfg.student.streams_per_clip,
-                                   noise=Noise(model=NoiseModel.load()), max_streams=cfg.student.max_streams,
+                                   noise=_stream_noise(cfg.student.stream_delay_ticks),
+                                   max_streams=cfg.student.max_streams,
                                    seed=cfg.student.stream_seed, root_estimate=cfg.student.guidance == "root3d",
                                    kin_pose=cfg.student.runtime_reset > 0)
         self.env = StudentEnv(self.bank, cfg.env, cfg.reward, cfg.student, cfg.weights, self.teacher, self.streams,
