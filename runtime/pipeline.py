@@ -942,10 +942,9 @@ class Pipeline:
         self._targets = targets
         diverged = self.sim.step1(targets)
         reset = False
-        falling = False
-        if not (diverged or bool(self.sim.fallen()[0])) and not standing:
-            falling = self._fall_watch.update(self.sim.body_pos[0], cur_ref)
-        if diverged or falling or bool(self.sim.fallen()[0]):
+        down = diverged or bool(self.sim.fallen()[0])
+        falling = not down and not standing and self._fall_watch.update(self.sim.body_pos[0], cur_ref)
+        if down or falling:
             if diverged:
                 flags |= recmod.FLAG_DIVERGED
                 self.summary.diverged += 1
