@@ -373,9 +373,11 @@ class Pipeline:
         self.cfg = cfg = config or PipelineConfig()
         if cfg.mode not in MODES:
             raise PipelineError(f"mode {cfg.mode!r}: expected one of {', '.join(MODES)}")
-        if not (cfg.fall_head_drop >= 0.0 and int(cfg.fall_head_ticks) >= 1):
+        try:  # FallWatch's own check, reported with the config's field names (the run makes its own)
+            FallWatch(cfg.fall_head_drop, cfg.fall_head_ticks)
+        except ValueError:
             raise PipelineError(f"fall_head_drop {cfg.fall_head_drop!r} / fall_head_ticks {cfg.fall_head_ticks!r}: "
-                                "expected metres >= 0 (0: off) and ticks >= 1")
+                                "expected metres >= 0 (0: off) and ticks >= 1") from None
         self.opened = opened
         self.source = opened.source
         self.fps = PHYSICS_SPEC.control_hz

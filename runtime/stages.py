@@ -451,7 +451,7 @@ class FallWatch:
     re-placement or while nobody is tracked."""
 
     def __init__(self, drop: float = FALL_HEAD_DROP_M, ticks: int = FALL_HEAD_TICKS):
-        if drop < 0 or ticks < 1:
+        if not (drop >= 0 and ticks >= 1):  # (a NaN drop fails too)
             raise ValueError(f"FallWatch: drop must be >= 0 and ticks >= 1, got drop={drop}, ticks={ticks}")
         self.drop = float(drop)
         self.ticks = int(ticks)
