@@ -283,7 +283,8 @@ def blend_pose(a: Pose, b: Pose, w: float) -> Pose:
 
 
 def extrapolate(prev: Pose, cur: Pose, ratio: float) -> Pose:
-    """Causal constant-velocity extrapolation: cur + ratio * (cur - prev), hinges inside the limits."""
+    """Causal constant-velocity extrapolation: cur + ratio * (cur - prev), hinges inside the limits (one pose, or
+    a batch: leading axis N)."""
     dq = rot.quat_mul(cur.root_quat, rot.quat_conj(prev.root_quat))
     aa = rot.quat_to_axis_angle(dq) * ratio
     q = rot.normalize(rot.quat_mul(rot.axis_angle_to_quat(aa), cur.root_quat))
@@ -515,19 +516,23 @@ def reset_velocities(prev: Pose, cur: Pose, span: float, share: float) -> dict[s
 
 
 class ReferenceState:
-    """FK of two consecutive reference poses -> the BodyState (at the second) a teacher reads."""
+    """FK of two consecutive reference poses -> the BodyState (at the second) a teacher reads.  One pose each
+    (root (3,)) gives a batch of one; a batch of N (root (N, 3), as the training env's causal references)
+    gives N rows."""
 
     def __init__(self):
         from physhmr.sim.motion import Kinematics
         self.fk = Kinematics()
 
     def __call__(self, cur: Pose, nxt: Pose, dt: float) -> BodyState:
-        bpos, bquat, _ = self.fk(np.stack([cur.root_pos, nxt.root_pos]), np.stack([cur.root_quat, nxt.root_quat]),
-                                 np.stack([cur.hinges, nxt.hinges]))
-        vel = (bpos[1] - bpos[0]) / dt
-        dq = rot.quat_mul(bquat[1], rot.quat_conj(bquat[0]))
+        two = [np.concatenate([np.atleast_2d(a), np.atleast_2d(b)]) for a, b in
+               ((cur.root_pos, nxt.root_pos), (cur.root_quat, nxt.root_quat), (cur.hinges, nxt.hinges))]
+        n = len(two[0]) // 2
+        bpos, bquat, _ = self.fk(*two)
+        vel = (bpos[n:] - bpos[:n]) / dt
+        dq = rot.quat_mul(bquat[n:], rot.quat_conj(bquat[:n]))
         angvel = rot.quat_to_axis_angle(dq) / dt
-        return BodyState(bpos[1:], bquat[1:], vel[None], angvel[None])
+        return BodyState(bpos[n:], bquat[n:], vel, angvel)
 
 
 # ---------------------------------------------------------------------------------- policy

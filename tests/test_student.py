@@ -237,6 +237,28 @@ def test_student_env_shapes_targets_and_no_ground_truth(tmp_path):
 
 
 @needs_encoder
+def test_causal_teacher_sees_the_reference_as_old_as_the_students_frame(tmp_path):
+    """student.teacher_causal: the teacher's input (and base) is the causal reference of ImitationEnv with each
+    episode's stream delay, so its targets use no more of the motion than the student sees."""
+    env, bank = _env(tmp_path, teacher_causal=True)
+    obs = env.reset()
+    delays = np.array([max(s.delay, 0) for s in env.stream])
+    assert env.ref_causal.all()
+    np.testing.assert_array_equal(env.ref_delay, delays)
+    ref = env.observed_reference(env.next_ref_index())
+    from physhmr.sim.observations import teacher_obs
+    np.testing.assert_allclose(obs["teacher"], teacher_obs(env.sim_state(), ref), atol=1e-6)
+    cur, nxt = env.causal_poses(np.arange(env.n))
+    np.testing.assert_allclose(cur.hinges, bank.hinges[bank.index(env.clip, np.maximum(env.frame - delays, 0))])
+    true = teacher_obs(env.sim_state(), bank.state(env.next_ref_index()))
+    assert np.abs(obs["teacher"] - true).max() > 1e-3
+    env.step_targets(env.teacher_targets(obs))  # the streams keep their delay across steps
+    np.testing.assert_array_equal(env.ref_delay[env.ref_causal], delays[env.ref_causal])
+    with pytest.raises(ValueError, match="teacher's training settings"):
+        _env(tmp_path, env={"ref_causal_share": 0.5})
+
+
+@needs_encoder
 def test_no_global_guidance_zeroes_the_rays(tmp_path):
     env, _ = _env(tmp_path, guidance="none")
     o = env.reset()["student"]
@@ -455,12 +477,17 @@ def test_student_config_rejects_unknown_fields():
         load_config(None, {"student": {"betta": 1}}, cls=StudentConfig)
 
 
-@pytest.mark.parametrize("path", sorted((REPO / "configs" / "student_ablations").glob("*.toml")) + [REPO / "configs" / "student.toml"],
+@pytest.mark.parametrize("path", sorted((REPO / "configs" / "student_ablations").glob("*.toml"))
+                         + [REPO / "configs" / "student.toml", REPO / "configs" / "student_causal.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
     from physhmr.sim.observations import GUIDANCE_MODES
     assert cfg.student.guidance in GUIDANCE_MODES
+    if path.stem == "student_causal":  # the causal teacher at the streams' own delay, in its own run folder
+        assert cfg.student.teacher_causal and list(cfg.student.stream_delay_ticks) == [1, 2]
+        assert cfg.student.teacher_checkpoint == "policies/teacher_causal/checkpoint.pt"
+        assert cfg.run.out_dir == "runs/student_causal"
 
 
 # ----------------------------------------------------------------------------- runner, export, runtime

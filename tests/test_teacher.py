@@ -105,6 +105,66 @@ def test_reference_noise_is_seen_not_rewarded(bank):
         np.testing.assert_allclose(v, expect[k])
 
 
+def test_causal_reference_is_tracks_input_and_is_seen_not_rewarded(bank):
+    """env.ref_causal_share: the policy sees the frame t - d extrapolated one tick -- the very BodyState and
+    residual base the runtime's Track builds (runtime.stages.extrapolate + ReferenceState + TeacherPolicy's
+    base) -- while the reward keeps the true reference; d is drawn per episode within ref_causal_delay."""
+    import dataclasses
+
+    from physhmr.runtime.stages import Pose, ReferenceState, extrapolate
+    from physhmr.sim import skeleton as sk
+    from physhmr.training.imitation_env import _FF
+    from physhmr.training.rewards import imitation_terms
+
+    cfg = _cfg("/tmp/unused")
+    clean = ImitationEnv(bank, cfg.env, cfg.reward, seed=3)
+    env = ImitationEnv(bank, dataclasses.replace(cfg.env, ref_causal_share=1.0, ref_causal_delay=[0, 2]),
+                       cfg.reward, seed=3)
+    clean.reset()
+    obs = env.reset()
+    np.testing.assert_array_equal(clean.clip, env.clip)  # its draws do not move the clip sampling
+    assert env.ref_causal.all() and set(env.ref_delay) <= {0, 1, 2}
+    env.ref_delay[:] = np.arange(8) % 3  # every delay present
+    env.frame[0] = 0  # the clip's first frame: no velocity to extrapolate
+    ref = env.observed_reference(env.next_ref_index())
+    rs, b, dt = ReferenceState(), bank, 1.0 / 30.0
+    for i in range(8):
+        f = int(env.frame[i] - env.ref_delay[i])
+        gc, gp = bank.index(env.clip[i], max(f, 0)), bank.index(env.clip[i], max(f - 1, 0))
+        cur = Pose(b.body_pos[gc, 0], b.body_quat[gc, 0], b.hinges[gc])
+        nxt = extrapolate(Pose(b.body_pos[gp, 0], b.body_quat[gp, 0], b.hinges[gp]), cur, 1.0)
+        want = rs(cur, nxt, dt)
+        np.testing.assert_allclose(ref.body_pos[i], want.body_pos[0], atol=1e-9)
+        np.testing.assert_allclose(ref.body_vel[i], want.body_vel[0], atol=1e-9)
+        base = nxt.hinges + _FF * (nxt.hinges - cur.hinges) / dt
+        np.testing.assert_allclose(env.base_targets()[i], base, atol=1e-9)
+        if f <= 0:  # at the first frame the extrapolation is the frame itself, at rest
+            np.testing.assert_allclose(ref.body_vel[i], 0.0, atol=1e-9)
+    true = bank.state(env.next_ref_index())
+    late = env.ref_delay > 0
+    assert np.abs(ref.body_pos[late] - true.body_pos[late]).max() > 1e-3  # an older frame is not t + 1
+    # the reward (and termination) keep the true reference
+    _, _, done, info = env.step(np.zeros((8, sk.NUM_HINGES)))
+    g = env.bank.index(env.clip, env.frame)
+    expect = imitation_terms(env.sim_state(), env.bank.state(g), env.sim.power(), env.reward_cfg)
+    assert (~done).sum() >= 6  # (env 0, moved to frame 0 above, may have been reset)
+    for k, v in info["terms"].items():
+        np.testing.assert_allclose(v[~done], expect[k][~done])
+    with pytest.raises(ValueError, match="ref_causal_delay"):
+        ImitationEnv(bank, dataclasses.replace(cfg.env, ref_causal_share=1.0, ref_causal_delay=[2, 1]), cfg.reward)
+    with pytest.raises(ValueError, match="ahead"):
+        env.set_causal(np.arange(2), -1)
+
+
+@pytest.mark.parametrize("name", ["teacher.toml", "teacher_causal.toml"])
+def test_teacher_configs_load(name):
+    cfg = load_config(str(HERE.parent / "configs" / name))
+    if name == "teacher_causal.toml":  # the causal continuation: its own run folder and committed checkpoint
+        assert cfg.env.ref_causal_share == 1.0 and list(cfg.env.ref_causal_delay) == [0, 2]
+        assert cfg.run.out_dir == "runs/teacher_causal" and cfg.run.seed_checkpoint == "policies/teacher_causal/checkpoint.pt"
+        assert cfg.env.num_envs == load_config(str(HERE.parent / "configs" / "teacher.toml")).env.num_envs
+
+
 def test_early_termination_when_far_from_reference(bank):
     cfg = _cfg("/tmp/unused")
     env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)

@@ -92,7 +92,8 @@ def _eval_teacher(args) -> int:
 
     if args.rest_velocity and args.rest_at is None:
         raise SystemExit("--rest-velocity needs --rest-at")
-    results = evaluate(bank, policy, env_cfg, rest_at=args.rest_at, rest_velocity=args.rest_velocity)
+    results = evaluate(bank, policy, env_cfg, rest_at=args.rest_at, rest_velocity=args.rest_velocity,
+                       causal_delay=args.causal_delay)
     out = Path(args.out)
     if args.render:
         import os
@@ -193,6 +194,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="recovery: start each clip this far in, at the reference pose at rest (a runtime reset)")
     v.add_argument("--rest-velocity", type=float, default=0.0, metavar="U",
                    help="with --rest-at: keep this share of the reference velocities (0 = at rest)")
+    v.add_argument("--causal-delay", type=int, default=None, metavar="D",
+                   help="give the policy the causal reference (frame t - D extrapolated one tick, Track's input) "
+                        "instead of the true frame t + 1")
     v.set_defaults(func=_eval_teacher)
 
     p = sub.add_parser("plot", help="training curve PNG from a log.csv")

@@ -105,6 +105,15 @@ class EnvConfig:
     ref_noise_hinge: float = 0.1
     """... std (rad) of per-tick errors on the reference hinges under the residual (the runtime's base is
     Kin's hinges: 0.22 rad RMS off, per-hinge median 0.10)."""
+    ref_causal_share: float = 0.0
+    """Share of episodes whose policy sees only what a causal runtime has of the reference: instead of the
+    true frame t + 1, the frame ``d`` ticks old (t - d, d drawn per episode from ``ref_causal_delay``)
+    extrapolated one tick at constant velocity from the frame before it (``runtime.stages.extrapolate`` and
+    ``ReferenceState``, exactly Track's input), the residual base from the extrapolated hinges too; the reward
+    and the termination keep the true reference.  The 100 M teacher, trained on the true t + 1, falls in 30 %
+    of the test walks given its extrapolation (11 % given the true frame)."""
+    ref_causal_delay: list[int] = field(default_factory=lambda: [0, 0])
+    """[lo, hi] ticks (0 <= lo <= hi <= 5): the age ``d`` of the newest reference frame of a causal episode."""
 
 
 @dataclass
@@ -276,6 +285,11 @@ class StudentSettings:
     training delay makes the student act on the frame its target comes from and lag the person by the
     difference at run time (session 14: the teacher given the true next frame falls in 11 % of the test
     walks, given its constant-velocity extrapolation -- what a causal policy has -- in 30 %)."""
+    teacher_causal: bool = False
+    """The teacher (its distillation targets, and the asymmetric critic's privileged input) sees the causal
+    reference of ``env.ref_causal_share`` with the delay of the episode's stream (at least 0): the reference
+    frame as old as the student's newest frame, extrapolated one tick -- the same information the student
+    has, so its targets are ones a causal policy can follow (for a teacher trained that way)."""
     termination_distance: float = 0.5
     """Early termination distance (m) for the student (the teacher's is env.termination_distance)."""
     runtime_reset: float = 0.0

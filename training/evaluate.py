@@ -23,7 +23,6 @@ from typing import Callable
 import numpy as np
 
 from physhmr.sim import metrics
-from physhmr.sim.observations import BodyState, teacher_obs
 
 from .config import EnvConfig, RewardConfig
 from .imitation_env import ImitationEnv, reference_velocities
@@ -56,9 +55,11 @@ def rest_frame(bank: ReferenceBank, clip: int, rest_at: float | None, fps: float
 
 def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray], env_cfg: EnvConfig,
                   clip_ids: np.ndarray | None = None, batch: int = 64, progress: bool = True,
-                  rest_at: float | None = None, rest_velocity: float = 0.0):
+                  rest_at: float | None = None, rest_velocity: float = 0.0, causal_delay: int | None = None):
     """Run each clip from its first frame (or, with ``rest_at``, from that time at rest, or keeping the
-    share ``rest_velocity`` of the reference's velocities) to its last;
+    share ``rest_velocity`` of the reference's velocities) to its last, the policy given the true reference
+    at t + 1 or, with ``causal_delay`` d, the causal one (``ImitationEnv.causal_poses``: frame t - d
+    extrapolated one tick, as Track has it);
     returns {clip: (sim body_pos (T', 24, 3), qpos (T', nq), fallen (T',))}, T' the frames run."""
     from tqdm import tqdm
     clip_ids = np.arange(bank.num_clips) if clip_ids is None else np.asarray(clip_ids)
@@ -77,6 +78,8 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
                       root_linvel=bank.body_vel[g, 0], root_angvel=bank.body_angvel[g, 0], hinge_vel=bank.dof_vel[g])
         if rest_at is not None:
             env.start_at_rest(np.arange(len(chunk)), **reference_velocities(bank, g, rest_velocity))
+        if causal_delay is not None:
+            env.set_causal(np.arange(len(chunk)), causal_delay)
         n_run = bank.lengths[chunk] - first
         T = int(n_run.max())
         rec = np.zeros((len(chunk), T, 24, 3))
@@ -85,7 +88,7 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
         rec[:, 0] = env.sim.body_pos
         qrec[:, 0] = env.sim.qpos
         for t in range(1, T):
-            obs = teacher_obs(BodyState.from_sim(env.sim), bank.state(env.next_ref_index()))
+            obs = env.observe()
             act = policy(obs)
             env.sim.step(env.targets(act))
             env.frame = np.minimum(env.frame + 1, bank.lengths[env.clip] - 1)
@@ -100,14 +103,15 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
 
 
 def evaluate(bank: ReferenceBank, policy, env_cfg: EnvConfig, clip_ids=None, fps: float = 30.0,
-             progress: bool = True, rest_at: float | None = None, rest_velocity: float = 0.0) -> list[ClipResult]:
+             progress: bool = True, rest_at: float | None = None, rest_velocity: float = 0.0,
+             causal_delay: int | None = None) -> list[ClipResult]:
     if rest_at is not None:  # recovery needs time to show: clips with under a second left after rest_at are skipped
         ids = np.arange(bank.num_clips) if clip_ids is None else np.asarray(clip_ids)
         clip_ids = ids[bank.lengths[ids] - np.array([rest_frame(bank, c, rest_at, fps) for c in ids]) >= fps]
         if not len(clip_ids):
             raise ValueError(f"evaluate: no clip runs a second past rest_at = {rest_at} s")
     sims = rollout_clips(bank, policy, env_cfg, clip_ids, progress=progress, rest_at=rest_at,
-                         rest_velocity=rest_velocity)
+                         rest_velocity=rest_velocity, causal_delay=causal_delay)
     results = []
     for c, (pred, _, fell) in sims.items():
         s = bank.starts[c] + rest_frame(bank, c, rest_at)

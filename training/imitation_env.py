@@ -22,6 +22,7 @@ import numpy as np
 
 from physhmr.sim import skeleton as sk
 from physhmr.sim.observations import BodyState, teacher_obs
+from physhmr.sim.physics_spec import PHYSICS_SPEC
 from physhmr.sim.shadow import VecShadowSim
 
 from .config import EnvConfig, RewardConfig
@@ -39,6 +40,19 @@ class Episode:
     ret: float
     rest: bool = False
     """It began at rest (``env.rest_start``, or the student's runtime-style reset)."""
+
+
+def causal_delay_range(cfg: EnvConfig) -> tuple[int, int]:
+    """``env.ref_causal_delay`` checked: (lo, hi) ticks with 0 <= lo <= hi <= 5."""
+    try:
+        lo, hi = (int(x) for x in cfg.ref_causal_delay)
+    except (TypeError, ValueError):
+        raise ValueError(f"env.ref_causal_delay {cfg.ref_causal_delay!r}: expected [lo, hi] ticks") from None
+    if not 0 <= lo <= hi <= 5:
+        raise ValueError(f"env.ref_causal_delay {list(cfg.ref_causal_delay)}: expected [lo, hi] with 0 <= lo <= hi <= 5")
+    if not 0.0 <= cfg.ref_causal_share <= 1.0:
+        raise ValueError(f"env.ref_causal_share {cfg.ref_causal_share}: expected a share in [0, 1]")
+    return lo, hi
 
 
 def reference_velocities(bank: ReferenceBank, g: np.ndarray, share) -> dict[str, np.ndarray]:
@@ -73,6 +87,12 @@ class ImitationEnv:
         """Per env: this episode sees its reference through Kin-like errors (``env.ref_noise_share``)."""
         self.ref_offset = np.zeros((self.n, 3))
         """Per env: the episode's horizontal offset of the observed reference (m)."""
+        self.ref_causal = np.zeros(self.n, bool)
+        """Per env: this episode sees a causal reference (``env.ref_causal_share``): the frame
+        ``ref_delay`` ticks old, extrapolated one tick."""
+        self.ref_delay = np.zeros(self.n, np.int64)
+        self._causal_lo, self._causal_hi = causal_delay_range(cfg)
+        self._ref_state = None
         self.noise_rng = np.random.default_rng([seed, 0x6E6F6973])
         """Reference noise draws (its own stream: the clip sampling is the same with or without it)."""
         self.fail_ema = np.full(bank.num_clips, 0.5)
@@ -130,6 +150,9 @@ class ImitationEnv:
             self.ref_noisy[ids] = self.noise_rng.random(len(ids)) < self.cfg.ref_noise_share
             self.ref_offset[ids] = 0.0
             self.ref_offset[ids, :2] = self.noise_rng.normal(0.0, self.cfg.ref_noise_root, (len(ids), 2))
+        if self.cfg.ref_causal_share > 0:
+            self.ref_causal[ids] = self.noise_rng.random(len(ids)) < self.cfg.ref_causal_share
+            self.ref_delay[ids] = self.noise_rng.integers(self._causal_lo, self._causal_hi + 1, len(ids))
         if self.cfg.rest_start > 0:  # (no draw otherwise: existing runs keep their random streams)
             mask = self.rng.random(len(ids)) < self.cfg.rest_start
             rest = ids[mask]
@@ -191,11 +214,50 @@ class ImitationEnv:
             return self.bank.index(self.clip, self.frame + 1)
         return self.bank.index(self.clip[ids], self.frame[ids] + 1)
 
+    def set_causal(self, ids: np.ndarray, delay: int | np.ndarray) -> None:
+        """Envs ``ids`` see a causal reference with newest frame ``delay`` ticks old (>= 0) from now on (their
+        episode's draw of ``env.ref_causal_share``; the student's env and the evaluation set it)."""
+        delay = np.broadcast_to(np.asarray(delay, np.int64), (len(ids),))
+        if np.any(delay < 0):
+            raise ValueError(f"causal reference delay {delay.min()} < 0: a causal reference cannot be ahead")
+        self.ref_causal[ids] = True
+        self.ref_delay[ids] = delay
+
+    def causal_poses(self, ids: np.ndarray):
+        """(cur, nxt) Poses (batched) of envs ``ids``' causal reference: cur = the reference at t - delay (at
+        least the clip's first frame), nxt = its one-tick constant-velocity extrapolation from the frame before
+        (nxt = cur at the clip's first frame: no velocity yet)."""
+        from physhmr.runtime.stages import Pose, extrapolate
+
+        f = self.frame[ids] - self.ref_delay[ids]
+        gc = self.bank.index(self.clip[ids], np.maximum(f, 0))
+        gp = self.bank.index(self.clip[ids], np.maximum(f - 1, 0))
+        b = self.bank
+        cur = Pose(b.body_pos[gc, 0], b.body_quat[gc, 0], b.hinges[gc])
+        prev = Pose(b.body_pos[gp, 0], b.body_quat[gp, 0], b.hinges[gp])
+        return cur, extrapolate(prev, cur, 1.0)
+
+    def _causal_rows(self, ids: np.ndarray) -> BodyState:
+        from physhmr.runtime.stages import ReferenceState
+
+        if self._ref_state is None:
+            self._ref_state = ReferenceState()
+        cur, nxt = self.causal_poses(ids)
+        return self._ref_state(cur, nxt, PHYSICS_SPEC.control_dt)
+
     def observed_reference(self, g: np.ndarray, ids: np.ndarray | None = None) -> BodyState:
-        """The reference state at bank rows ``g`` (of envs ``ids``, default all) as the policy sees it: clean,
-        or for the episodes drawn by ``env.ref_noise_share`` shifted by their offset and jittered per body
-        (velocities stay clean)."""
+        """The reference state at bank rows ``g`` (the next frames of envs ``ids``, default all) as the policy
+        sees it: clean; for the causal episodes (``env.ref_causal_share``) the extrapolation of an older frame
+        (:meth:`causal_poses`); for the episodes drawn by ``env.ref_noise_share`` then shifted by their offset
+        and jittered per body (velocities stay clean)."""
         ref = self.bank.state(g)
+        ids_all = np.arange(self.n) if ids is None else np.asarray(ids)
+        c = self.ref_causal[ids_all]
+        if c.any():
+            rows = self._causal_rows(ids_all[c])
+            ref = BodyState(ref.body_pos.copy(), ref.body_quat.copy(), ref.body_vel.copy(), ref.body_angvel.copy())
+            for k in ("body_pos", "body_quat", "body_vel", "body_angvel"):
+                getattr(ref, k)[c] = getattr(rows, k)
         m = self.ref_noisy if ids is None else self.ref_noisy[ids]
         if not m.any():
             return ref
@@ -212,12 +274,19 @@ class ImitationEnv:
     def base_targets(self) -> np.ndarray:
         g = self.next_ref_index()
         base = self.bank.hinges[g]
+        vel = self.bank.dof_vel[g]
+        if self.ref_causal.any():  # Track's base: the extrapolated hinges and their one-tick velocity
+            ids = np.nonzero(self.ref_causal)[0]
+            cur, nxt = self.causal_poses(ids)
+            base, vel = base.copy(), vel.copy()
+            base[ids] = nxt.hinges
+            vel[ids] = (nxt.hinges - cur.hinges) / PHYSICS_SPEC.control_dt
         if self.ref_noisy.any():  # the runtime's base is Kin's hinges
             base = base.copy()
             m = self.ref_noisy
             base[m] += self.noise_rng.normal(0.0, self.cfg.ref_noise_hinge, (int(m.sum()), base.shape[1]))
         if self.cfg.residual_base == "pd_ff":
-            base = base + _FF * self.bank.dof_vel[g]
+            base = base + _FF * vel
         elif self.cfg.residual_base != "ref":
             raise ValueError(f"env.residual_base must be 'ref' or 'pd_ff', got {self.cfg.residual_base!r}")
         return base

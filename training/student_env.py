@@ -92,6 +92,10 @@ class StudentEnv(ImitationEnv):
             raise ValueError(f"student.guidance must be one of {GUIDANCE}, got {student.guidance!r}")
         if len(streams.clips) != bank.num_clips:
             raise ValueError(f"StudentEnv: {len(streams.clips)} stream clips for {bank.num_clips} reference clips")
+        if cfg.ref_noise_share > 0 or cfg.ref_causal_share > 0:
+            raise ValueError(f"student: env.ref_noise_share {cfg.ref_noise_share} / env.ref_causal_share "
+                             f"{cfg.ref_causal_share} are the teacher's training settings; the student's teacher "
+                             "sees the true reference, or with student.teacher_causal its causal one")
         cfg = copy.deepcopy(cfg)
         cfg.residual_base = teacher.residual_base  # the teacher's targets use its own base and scale
         cfg.action_scale = teacher.multiplier
@@ -117,6 +121,8 @@ class StudentEnv(ImitationEnv):
         ks = self.rng.integers(0, self.student_cfg.streams_per_clip, len(ids))
         for i, k in zip(ids, ks):
             self.stream[i] = self.streams.get(int(self.clip[i]), int(k))
+        if self.student_cfg.teacher_causal:
+            self.set_causal(ids, [max(int(self.stream[i].delay), 0) for i in ids])
         share = self.student_cfg.runtime_reset
         if share > 0:
             self._runtime_reset(ids[self.rng.random(len(ids)) < share])
@@ -183,7 +189,7 @@ class StudentEnv(ImitationEnv):
         if mode != "rays":
             root = self.root_estimates(ids) if mode == "root3d" else None
             s = apply_guidance(s, mode, sim, root)
-        return {"student": s, "teacher": teacher_obs(sim, self.bank.state(self.next_ref_index(ids)))}
+        return {"student": s, "teacher": teacher_obs(sim, self.observed_reference(self.next_ref_index(ids), ids))}
 
     def teacher_targets(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """The teacher's absolute target at the current state (what the student distils)."""
