@@ -250,12 +250,11 @@ class ImitationEnv:
         sees it: clean; for the causal episodes (``env.ref_causal_share``) the extrapolation of an older frame
         (:meth:`causal_poses`); for the episodes drawn by ``env.ref_noise_share`` then shifted by their offset
         and jittered per body (velocities stay clean)."""
-        ref = self.bank.state(g)
+        ref = self.bank.state(np.asarray(g))  # (index arrays: its arrays are copies, not views of the bank)
         ids_all = np.arange(self.n) if ids is None else np.asarray(ids)
         c = self.ref_causal[ids_all]
         if c.any():
             rows = self._causal_rows(ids_all[c])
-            ref = BodyState(ref.body_pos.copy(), ref.body_quat.copy(), ref.body_vel.copy(), ref.body_angvel.copy())
             for k in ("body_pos", "body_quat", "body_vel", "body_angvel"):
                 getattr(ref, k)[c] = getattr(rows, k)
         m = self.ref_noisy if ids is None else self.ref_noisy[ids]
