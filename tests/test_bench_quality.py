@@ -131,3 +131,57 @@ def test_harness_sim_uses_the_runtimes_early_fall_test():
                 break
         assert s.resets == 1 and s.early == (1 if drop else 0)
     assert first[0.3] < first[0.0]  # caught on the way down, not once on the floor
+
+
+def _per_clip(path, method, values):
+    """A per_clip.csv with one ``method`` row per clip: values = [(clip, mpjpe, resets)]."""
+    keys = ["clip", "method", "pa_mpjpe", "mpjpe", "fs", "hv", "success_pa100", "resets"]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        for clip, mp, resets in values:
+            w.writerow({"clip": clip, "method": "gt", "pa_mpjpe": 0.0, "mpjpe": 0.0, "fs": 1.0, "hv": 0.1,
+                        "success_pa100": True, "resets": 0})
+            w.writerow({"clip": clip, "method": method, "pa_mpjpe": mp / 2, "mpjpe": mp, "fs": 10.0, "hv": 5.0,
+                        "success_pa100": mp < 200, "resets": resets})
+
+
+def test_compare_pairs_runs_by_clip_and_reports_the_paired_error(tmp_path, capsys):
+    rng = np.random.default_rng(3)
+    clips = [f"walk_{i:02d}@0#{s}" for i in range(20) for s in (1, 2)]
+    base = 100 + 40 * rng.standard_normal(len(clips))  # the runs' own spread ...
+    delta = -5 + rng.standard_normal(len(clips))  # ... far larger than B's gain
+    _per_clip(tmp_path / "a.csv", "v2a", [(c, m, int(m > 120)) for c, m in zip(clips, base)])
+    # B's file lists the clips in another order: pairing is by clip, not by row
+    _per_clip(tmp_path / "b.csv", "track", [(c, m, 0) for c, m in reversed(list(zip(clips, base + delta)))])
+    res = B.paired_compare(B.read_per_clip(tmp_path / "a.csv"), B.read_per_clip(tmp_path / "b.csv"), "v2a", "track")
+    m = res["metrics"]["mpjpe"]
+    assert res["runs"] == len(clips) and m["n"] == len(clips)
+    assert m["diff"] == pytest.approx(delta.mean()) and m["se"] == pytest.approx(delta.std(ddof=1) / np.sqrt(len(clips)))
+    assert m["a"] == pytest.approx(base.mean()) and m["b"] == pytest.approx((base + delta).mean())
+    assert res["metrics"]["pa_mpjpe"]["diff"] == pytest.approx(delta.mean() / 2)
+    assert res["fell_pct_a"] == pytest.approx(100 * np.mean(base > 120)) and res["fell_pct_b"] == 0.0
+    assert res["b_better"] == int((delta < 0).sum())
+    # through the CLI: the table and the numbers beside it
+    from physhmr.runtime.cli import build_parser
+
+    a = build_parser().parse_args(["bench", "compare", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"),
+                                   "--method-b", "track", "--out", str(tmp_path / "cmp.md")])
+    assert a.func(a) == 0
+    assert f"{delta.mean():+.2f} ± {delta.std(ddof=1) / np.sqrt(len(clips)):.2f}" in capsys.readouterr().out
+    assert (tmp_path / "cmp.md").is_file() and (tmp_path / "cmp.json").is_file()
+
+
+def test_compare_refuses_runs_of_different_clips_and_bad_files(tmp_path):
+    _per_clip(tmp_path / "a.csv", "v2a", [("walk_a", 90.0, 0), ("walk_b", 80.0, 1)])
+    _per_clip(tmp_path / "b.csv", "v2a", [("walk_a", 90.0, 0), ("walk_c", 80.0, 1)])
+    ra, rb = B.read_per_clip(tmp_path / "a.csv"), B.read_per_clip(tmp_path / "b.csv")
+    with pytest.raises(ValueError, match="different clips.*1 only in A.*walk_b.*--camera-seed"):
+        B.paired_compare(ra, rb)
+    with pytest.raises(ValueError, match="no rows of method 'kin'.*'gt', 'v2a'"):
+        B.paired_compare(ra, ra, method_b="kin")
+    with pytest.raises(FileNotFoundError, match="no per_clip.csv"):
+        B.read_per_clip(tmp_path / "missing")
+    (tmp_path / "bad.csv").write_text("clip,method,mpjpe\nwalk_a,v2a,lots\n")
+    with pytest.raises(ValueError, match=r"bad.csv: row 2, column 'mpjpe': 'lots' is not a number"):
+        B.read_per_clip(tmp_path / "bad.csv")

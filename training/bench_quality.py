@@ -455,6 +455,107 @@ def _run_cli(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------------------
+# Paired comparison of two runs (``physhmr bench compare``)
+
+COMPARE_METRICS = ("mpjpe", "pa_mpjpe", "fs", "hv", "resets")
+"""Per-run quantities ``paired_compare`` reports (per_clip.csv columns)."""
+
+
+def read_per_clip(path: Path) -> list[dict]:
+    """Rows of a ``per_clip.csv`` (a run folder or the file), numbers parsed; errors name the file."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "per_clip.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no per_clip.csv (a `physhmr bench quality --out` folder is expected)")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows or "clip" not in rows[0] or "method" not in rows[0]:
+        raise ValueError(f"{path}: not a bench quality per_clip.csv (no clip / method columns)")
+    for i, r in enumerate(rows):
+        for k, v in list(r.items()):
+            if k in ("clip", "method"):
+                continue
+            if v in ("True", "False"):
+                r[k] = v == "True"
+                continue
+            try:
+                r[k] = float(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"{path}: row {i + 2}, column {k!r}: {v!r} is not a number") from None
+    return rows
+
+
+def paired_compare(rows_a: list[dict], rows_b: list[dict], method_a: str = "v2a", method_b: str | None = None,
+                   metrics: Sequence[str] = COMPARE_METRICS) -> dict:
+    """B against A on the same runs (clip x camera seed): per metric the means and the mean paired
+    difference B - A with its standard error -- what ranks two policies when the runs' own spread (which
+    walk falls) is far larger than their difference.  Also the share of runs with a fall reset and the
+    number of runs B is better / worse on MPJPE.  The two runs must hold the same clips."""
+    method_b = method_b or method_a
+    a = {r["clip"]: r for r in rows_a if r["method"] == method_a}
+    b = {r["clip"]: r for r in rows_b if r["method"] == method_b}
+    if not a:
+        raise ValueError(f"run A has no rows of method {method_a!r} "
+                         f"(it has {sorted({r['method'] for r in rows_a})})")
+    if not b:
+        raise ValueError(f"run B has no rows of method {method_b!r} "
+                         f"(it has {sorted({r['method'] for r in rows_b})})")
+    if set(a) != set(b):
+        only_a, only_b = sorted(set(a) - set(b)), sorted(set(b) - set(a))
+        raise ValueError(f"the runs hold different clips ({len(only_a)} only in A, e.g. {only_a[:2]}; "
+                         f"{len(only_b)} only in B, e.g. {only_b[:2]}): run both with the same --contents, "
+                         "--max-clips, --clip-len and --camera-seed")
+    clips = list(a)
+    out = {"runs": len(clips), "method_a": method_a, "method_b": method_b, "metrics": {}}
+    for k in metrics:
+        if k not in a[clips[0]] or k not in b[clips[0]]:
+            raise ValueError(f"column {k!r} is missing from per_clip.csv")
+        x = np.array([float(a[c][k]) for c in clips])
+        y = np.array([float(b[c][k]) for c in clips])
+        d = y - x
+        ok = np.isfinite(d)
+        n = int(ok.sum())
+        se = float(d[ok].std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
+        out["metrics"][k] = {"a": float(np.nanmean(x)), "b": float(np.nanmean(y)),
+                             "diff": float(d[ok].mean()) if n else math.nan, "se": se, "n": n}
+    fa = [float(a[c].get("resets", 0)) > 0 for c in clips]
+    fb = [float(b[c].get("resets", 0)) > 0 for c in clips]
+    out["fell_pct_a"], out["fell_pct_b"] = 100 * float(np.mean(fa)), 100 * float(np.mean(fb))
+    if "mpjpe" in metrics:
+        d = np.array([float(b[c]["mpjpe"]) - float(a[c]["mpjpe"]) for c in clips])
+        out["b_better"], out["b_worse"] = int((d < 0).sum()), int((d > 0).sum())
+    return out
+
+
+def compare_table(res: dict, name_a: str, name_b: str) -> str:
+    """Markdown of ``paired_compare``'s result."""
+    lines = [f"# {name_b} against {name_a} ({res['method_b']} vs {res['method_a']}), {res['runs']} paired runs", "",
+             "| metric | A | B | B - A (± SE) |", "|---|---:|---:|---:|"]
+    for k, m in res["metrics"].items():
+        unit = M.METRIC_UNITS.get(k, "per run")
+        lines.append(f"| {k} ({unit}) | {m['a']:.2f} | {m['b']:.2f} | {m['diff']:+.2f} ± {m['se']:.2f} |")
+    lines.append(f"| runs with a fall (%) | {res['fell_pct_a']:.1f} | {res['fell_pct_b']:.1f} | "
+                 f"{res['fell_pct_b'] - res['fell_pct_a']:+.1f} |")
+    if "b_better" in res:
+        lines += ["", f"B's MPJPE lower on {res['b_better']} runs, higher on {res['b_worse']}."]
+    return "\n".join(lines) + "\n"
+
+
+def _compare_cli(args) -> int:
+    ra, rb = read_per_clip(Path(args.a)), read_per_clip(Path(args.b))
+    res = paired_compare(ra, rb, args.method_a, args.method_b)
+    text = compare_table(res, args.a, args.b)
+    print(text, end="")
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        out.with_suffix(".json").write_text(json.dumps(res, indent=2))
+    return 0
+
+
 def register(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks")
     bs = b.add_subparsers(dest="bench_what", required=True, metavar="WHAT")
@@ -491,6 +592,13 @@ def register(sub) -> None:
                         "Kin's for 2 ticks (default: the runtime's, PipelineConfig.fall_head_drop; 0: off)")
     q.add_argument("--out", default="runs/bench_quality")
     q.set_defaults(func=_run_cli)
+    c = bs.add_parser("compare", help="two bench quality runs paired by clip and camera: mean differences +- SE")
+    c.add_argument("a", help="run folder (or per_clip.csv) A, the baseline")
+    c.add_argument("b", help="run folder (or per_clip.csv) B")
+    c.add_argument("--method-a", default="v2a", help="method row of A (default v2a)")
+    c.add_argument("--method-b", default=None, help="method row of B (default: --method-a)")
+    c.add_argument("--out", default=None, help="also write the table here (.md) and the numbers beside it (.json)")
+    c.set_defaults(func=_compare_cli)
 
 
 def main(argv=None) -> int:
