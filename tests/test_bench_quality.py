@@ -130,7 +130,29 @@ def test_harness_sim_uses_the_runtimes_early_fall_test():
                 first[drop] = t
                 break
         assert s.resets == 1 and s.early == (1 if drop else 0)
+        assert s.fall_ticks == [(t, t)]  # t ticks stepped, placed at the start (tick 0)
+        for u in range(1, 90):  # the reset placed it again: the next fall counts from there
+            k = SimpleNamespace(**{**k0.__dict__, "timestamp": (t + u) / 30.0})
+            s.observe(k)
+            s.step(buckled, k)
+            if s.resets == 2:
+                break
+        assert s.fall_ticks[1] == (t + u, u)
     assert first[0.3] < first[0.0]  # caught on the way down, not once on the floor
+
+
+def test_fall_timing_columns_and_their_summary(result, tmp_path):
+    rows = [dict(r) for r in result[0]]
+    kin = [r for r in rows if r["method"] == "kin-ik"]
+    assert all(np.isnan(r["first_fall_tick"]) and np.isnan(r["fall_after_placement"]) for r in rows)
+    s = next(x for x in B.summarise(rows) if x["method"] == "kin-ik")
+    assert np.isnan(s["first_fall_tick"]) and np.isnan(s["fall_after_placement"])
+    kin[0].update(resets=2, first_fall_tick=30.0, fall_after_placement=25.0)
+    kin[1].update(resets=1, first_fall_tick=50.0, fall_after_placement=41.0)
+    s = next(x for x in B.summarise(rows) if x["method"] == "kin-ik")
+    assert s["first_fall_tick"] == 40.0 and s["fall_after_placement"] == 33.0 and s["fell_pct"] == 100.0
+    B.write_outputs(B.summarise(rows), rows, tmp_path, "falls")
+    assert "| kin-ik | 3 | 0 | 100.0 | 40 | 33 |" in (tmp_path / "table.md").read_text()
 
 
 def _per_clip(path, method, values):

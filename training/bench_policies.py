@@ -68,7 +68,9 @@ class _Sim:
     (``runtime.stages.reset_velocities``) or, slower than ``balance_speed``, is tipped over its feet at rest
     (``sim.shadow.balanced_root``).  A fall is ``ShadowSim.fallen`` or, ``fall_head_drop`` > 0, the early
     fall test (``runtime.stages.FallWatch``).  ``resets`` counts the falls (``early`` those of the early
-    test), ``starts`` the moving starts."""
+    test), ``starts`` the moving starts; ``fall_ticks`` holds per fall (tick of the fall, ticks since the
+    avatar was last placed: the start, the moving start or the reset before) -- the falls of a policy that
+    cannot take up the state it is put in come 10-60 ticks after a placement."""
 
     def __init__(self, reset_velocity: float = 0.0, balance_speed: float = 0.0, start_velocity: float = 0.0,
                  fall_head_drop: float = 0.0):
@@ -86,6 +88,9 @@ class _Sim:
         self._start = PendingStart()  # a start at rest awaiting its moving-start decision
         self._watch = FallWatch(fall_head_drop)  # the early fall test
         self.early = 0  # of the resets: the early fall test's
+        self.tick = 0  # control ticks stepped
+        self.placed = 0  # tick of the last placement
+        self.fall_ticks: list[tuple[int, int]] = []
 
     def _see(self, k) -> None:
         from physhmr.runtime.stages import Pose
@@ -106,6 +111,7 @@ class _Sim:
         self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
         self._start.cancel()
         self._watch.clear()
+        self.placed = self.tick
 
     def start(self, k) -> None:
         """The clip's first start (the runtime's acquisition far from the avatar)."""
@@ -120,6 +126,7 @@ class _Sim:
             self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
             self._watch.clear()
             self.starts += 1
+            self.placed = self.tick
 
     def step(self, targets, k) -> np.ndarray:
         from physhmr.runtime.stages import Pose
@@ -128,7 +135,9 @@ class _Sim:
         diverged = self.sim.step1(targets)
         down = diverged or bool(self.sim.fallen()[0])
         falling = not down and self._watch.update(self.sim.body_pos[0], Pose(k.root_pos, k.root_quat, k.hinges))
+        self.tick += 1
         if down or falling:
+            self.fall_ticks.append((self.tick, self.tick - self.placed))
             self.reset_to(k, moving=True)
             self.resets += 1
             self.early += int(falling)
@@ -165,6 +174,7 @@ def track_method(ctx, teacher: str | Path | None = None) -> Callable:
         run.resets = getattr(run, "resets", 0) + s.resets
         run.starts = getattr(run, "starts", 0) + s.starts
         run.early = getattr(run, "early", 0) + s.early
+        run.fall_ticks = list(s.fall_ticks)  # this run's
         return out
 
     return run
@@ -211,6 +221,7 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
         run.resets = getattr(run, "resets", 0) + s.resets
         run.starts = getattr(run, "starts", 0) + s.starts
         run.early = getattr(run, "early", 0) + s.early
+        run.fall_ticks = list(s.fall_ticks)  # this run's
         return out
 
     return run

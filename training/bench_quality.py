@@ -189,16 +189,20 @@ def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int | Se
         st = make_stream(clip, rng, noise=noise, name=name)
         gt = clip.body_pos
         rows.append({"clip": name, "method": "gt", **M.clip_metrics(gt, gt, clip.fps), "resets": 0, "moving_starts": 0,
-                     "early_falls": 0})
+                     "early_falls": 0, "first_fall_tick": math.nan, "fall_after_placement": math.nan})
         for m, run in runners.items():
             t0 = time.perf_counter()
             before, starts, early = getattr(run, "resets", 0), getattr(run, "starts", 0), getattr(run, "early", 0)
+            run.fall_ticks = []
             pred = run(st)
             timing[m] += time.perf_counter() - t0
+            falls = getattr(run, "fall_ticks", [])  # physics rows: (tick, ticks since the last placement) per fall
             rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps),
                          "resets": getattr(run, "resets", 0) - before,  # physics rows: fall resets
                          "moving_starts": getattr(run, "starts", 0) - starts,
-                         "early_falls": getattr(run, "early", 0) - early})
+                         "early_falls": getattr(run, "early", 0) - early,
+                         "first_fall_tick": float(falls[0][0]) if falls else math.nan,
+                         "fall_after_placement": float(np.median([f[1] for f in falls])) if falls else math.nan})
     frames = len(seeds) * sum(len(c) for _, c in clips)
     return rows, {m: 1000 * timing[m] / max(frames, 1) for m in methods}
 
@@ -236,6 +240,12 @@ def summarise(rows: list[dict]) -> list[dict]:
         row["fell_pct"] = 100 * float(np.mean([r.get("resets", 0) > 0 for r in mine]))
         row["moving_starts"] = int(sum(r.get("moving_starts", 0) for r in mine))
         row["early_falls"] = int(sum(r.get("early_falls", 0) for r in mine))
+        first = [r.get("first_fall_tick", math.nan) for r in mine]
+        first = [f for f in first if np.isfinite(f)]
+        row["first_fall_tick"] = float(np.median(first)) if first else math.nan  # median over the runs with a fall
+        after = [r.get("fall_after_placement", math.nan) for r in mine]
+        after = [f for f in after if np.isfinite(f)]
+        row["fall_after_placement"] = float(np.median(after)) if after else math.nan
         k = sum(bool(r["success_pa100"]) for r in mine)
         row["sr_pa100_lo"], row["sr_pa100_hi"] = wilson_interval(k, len(mine))
         mp = np.array([r["mpjpe"] for r in mine], np.float64)
@@ -265,14 +275,19 @@ def write_outputs(summary: list[dict], rows: list[dict], out: Path, title: str, 
         cells = [f"{r[c]:.1f} ({r[c + '_own']:.1f})" for c in cols]
         lines.append(f"| {r['method']} | {r['sr_pa100']:.1f} | {r['sr_pa50_all']:.1f} | " + " | ".join(cells) + " |")
     lines += ["", "Means over all clips, successes or not (physics rows: fall resets to Kin counted; SR with its 95 % "
-              "Wilson interval, MPJPE +- its standard error over the clips):", "",
-              "| method | resets | of them early | clips with a reset (%) | moving starts | SR PA<100 (%) [95 %] | "
+              "Wilson interval, MPJPE +- its standard error over the clips; of the clips with a fall, the median tick "
+              "of the first and the median ticks from the avatar's last placement -- start, moving start or reset -- "
+              "to a fall):", "",
+              "| method | resets | of them early | clips with a reset (%) | first fall (tick) | fall after a placement "
+              "(ticks) | moving starts | SR PA<100 (%) [95 %] | "
               + " | ".join(f"{c.upper()} ({M.METRIC_UNITS[c]})" for c in cols) + " |",
-              "|" + "---|" * (6 + len(cols))]
+              "|" + "---|" * (8 + len(cols))]
     for r in summary:
         cells = [f"{r[c + '_all']:.1f}" + (f" ± {r['mpjpe_all_se']:.1f}" if c == "mpjpe" else "") for c in cols]
+        timing = [f"{r.get(c, math.nan):.0f}" if np.isfinite(r.get(c, math.nan)) else "–"
+                  for c in ("first_fall_tick", "fall_after_placement")]
         lines.append(f"| {r['method']} | {r.get('resets', 0)} | {r.get('early_falls', 0)} | {r['fell_pct']:.1f} | "
-                     f"{r.get('moving_starts', 0)} | "
+                     f"{timing[0]} | {timing[1]} | {r.get('moving_starts', 0)} | "
                      f"{r['sr_pa100']:.1f} "
                      f"[{r['sr_pa100_lo']:.0f}-{r['sr_pa100_hi']:.0f}] | " + " | ".join(cells) + " |")
     if extra:
