@@ -333,24 +333,76 @@ def test_root_estimate_of_the_stream_is_the_runtimes_kin(tmp_path):
     assert np.abs(r[:, :3]).max() > 0 and not r[:, 3:].any() and not o[:, sl["ray_conf"]].any()
 
 
-@needs_encoder
-def test_runtime_reset_episodes_start_at_kins_pose_at_rest_and_lifted(tmp_path):
-    """student.runtime_reset = 1: every episode (where Kin has an estimate) starts as the runtime's fall
-    reset does; 0: reference-state initialisation with the reference's velocities."""
-    from physhmr.sim.shadow import RESET_LIFT, SITE_SOLE
+def _held(clip, every: int = 3):
+    """A Kin-like per-tick estimate of ``clip``: every ``every``-th tick holds the previous one (a frame
+    without a new estimate), NaN before the second tick (no estimate yet)."""
+    pos, quat, hinges = clip.root_pos.copy(), clip.root_quat.copy(), clip.hinges.copy()
+    for j in range(every, len(hinges), every):
+        pos[j], quat[j], hinges[j] = pos[j - 1], quat[j - 1], hinges[j - 1]
+    for x in (pos, quat, hinges):
+        x[0] = np.nan
+    return pos, quat, hinges
 
-    env, bank = _env(tmp_path, runtime_reset=1.0)
-    env.reset()
-    kin = np.array([env.stream[i].kin_pose[2][min(int(env.frame[i]), len(env.stream[i].kin_pose[2]) - 1)]
-                    for i in range(env.n)])
-    ok = np.isfinite(kin[:, 0])
-    assert ok.any() and env.runtime_resets == ok.sum()
-    np.testing.assert_allclose(env.sim.hinge_pos[ok], np.clip(kin[ok], sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1]),
-                               atol=1e-9)
-    assert np.abs(env.sim.hinge_vel[ok]).max() == 0.0 and np.abs(env.sim.body_vel[ok]).max() == 0.0
-    assert (env.sim.site_pos[ok][:, :, 2].min(-1) >= RESET_LIFT + SITE_SOLE - 1e-6).all()
-    g = bank.index(env.clip, env.frame)
-    assert not np.allclose(env.sim.hinge_pos[ok], bank.hinges[g][ok], atol=1e-3)  # not the reference pose
+
+def test_runtime_placement_is_the_runtimes_start_and_fall_reset():
+    """Training's runtime-style starts decide as the runtime does (runtime.stages on Kin's history): a walker
+    is placed with start_velocity of its velocity (a moving start) or, as a fall reset, reset_velocity of its
+    last one; a standing person at rest, tipped over a standing stance (start) or over the feet (reset)."""
+    from physhmr.runtime.pipeline import PipelineConfig
+    from physhmr.training.student_env import runtime_placement
+
+    cfg = PipelineConfig()
+    dt = 1 / 30
+    walk = _held(procedural.walk(2.0, speed=1.2))
+    t = 40
+    pose, plan = runtime_placement(walk, t, dt)
+    np.testing.assert_array_equal(pose.hinges, walk[2][t])
+    assert plan["balance"] is False
+    v = plan["root_linvel"]
+    assert v[0] == pytest.approx(cfg.start_velocity * 1.2, rel=0.15) and abs(v[1]) < 0.15
+    assert np.abs(plan["hinge_vel"]).max() > 0.5  # the legs swing
+    pose, plan = runtime_placement(walk, t, dt, fall=True)
+    assert plan["balance"] is False
+    assert plan["root_linvel"][0] == pytest.approx(cfg.reset_velocity * 1.2, rel=0.3)
+    stand = _held(procedural.stand(2.0, sway=0.05))  # a standing person: the estimates differ, the root stays
+    assert runtime_placement(stand, t, dt)[1] == {"balance": "stance"}
+    assert runtime_placement(stand, t, dt, fall=True)[1] == {"balance": True}
+    # Kin's first estimate: no history -- the acquisition's placement, or a fall reset at rest over the stance
+    assert runtime_placement(walk, 1, dt)[1] == {"balance": "stance"}
+    assert runtime_placement(walk, 1, dt, fall=True)[1] == {"balance": "stance"}
+    # the settings are the runtime's: a config without the moving start places every start at rest
+    assert runtime_placement(walk, t, dt, cfg=PipelineConfig(start_velocity=0.0))[1] == {"balance": "stance"}
+
+
+@needs_encoder
+def test_runtime_reset_episodes_start_where_the_runtime_puts_the_humanoid(tmp_path):
+    """student.runtime_reset = 1: every episode (where Kin has an estimate) starts at Kin's pose of that tick,
+    placed by runtime_placement (velocities included), lifted clear of the floor; 0: reference-state
+    initialisation with the reference's velocities."""
+    from physhmr.sim.shadow import RESET_LIFT, SITE_SOLE
+    from physhmr.training.student_env import runtime_placement
+
+    for fall_share in (0.0, 1.0):
+        env, bank = _env(tmp_path, runtime_reset=1.0, runtime_reset_fall_share=fall_share)
+        env.reset()
+        kin = [env.stream[i].kin_pose for i in range(env.n)]
+        ts = [min(int(env.frame[i]), len(kin[i][2]) - 1) for i in range(env.n)]
+        ok = np.array([np.isfinite(k[2][t, 0]) for k, t in zip(kin, ts)])
+        assert ok.any() and env.runtime_resets == ok.sum()
+        for i in np.nonzero(ok)[0]:
+            pose, plan = runtime_placement(kin[i], ts[i], env.dt, fall=bool(fall_share))
+            np.testing.assert_allclose(env.sim.hinge_pos[i], np.clip(pose.hinges, sk.HINGE_LIMITS[:, 0],
+                                                                     sk.HINGE_LIMITS[:, 1]), atol=1e-9)
+            np.testing.assert_allclose(env.sim.hinge_vel[i], plan.get("hinge_vel", np.zeros(sk.NUM_HINGES)), atol=1e-9)
+            if "root_linvel" in plan:
+                np.testing.assert_allclose(env.sim.body_vel[i, 0], plan["root_linvel"], atol=1e-9)
+        assert env.runtime_moving == sum("hinge_vel" in runtime_placement(kin[i], ts[i], env.dt, bool(fall_share))[1]
+                                         for i in np.nonzero(ok)[0])
+        assert (env.sim.site_pos[ok][:, :, 2].min(-1) >= RESET_LIFT + SITE_SOLE - 1e-6).all()
+        g = bank.index(env.clip, env.frame)
+        assert not np.allclose(env.sim.hinge_pos[ok], bank.hinges[g][ok], atol=1e-3)  # not the reference pose
+    with pytest.raises(ValueError, match="student.runtime_reset_fall_share must be a share in"):
+        _env(tmp_path, runtime_reset=1.0, runtime_reset_fall_share=1.5)
 
     env0, bank0 = _env(tmp_path, runtime_reset=0.0)
     env0.reset()

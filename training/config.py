@@ -293,16 +293,20 @@ class StudentSettings:
     termination_distance: float = 0.5
     """Early termination distance (m) for the student (the teacher's is env.termination_distance)."""
     runtime_reset: float = 0.0
-    """Share of episodes that start the way the runtime resets the humanoid after a fall: Kin's pose
-    estimate of that tick from the episode's stream (its root, root rotation and hinges, the runtime's
-    estimators run causally over the stream), at rest, lifted clear of the floor
-    (``sim.shadow.lifted_root``); the rest start at the reference state with its velocities (RSI).
-    Measured (session 4, the harness's 16 walks): the committed student fell 25 times from Kin-pose
-    resets at rest, 14 from reference poses at rest, 7 from reference states with their velocities.
-    But Kin's estimate is 0.1-0.25 m off the reference root (0.2-0.4 m worst body), so with the 0.5 m
-    termination such episodes end within ~7 ticks even with the teacher acting (98 % fail), and Kin
-    over every stream costs ~6 s a stream.  ``env.rest_start`` / ``env.rest_grace_steps`` train the
-    recovery (the teacher first)."""
+    """Share of episodes that start where the runtime puts the humanoid: Kin's pose estimate of that tick
+    from the episode's stream (the runtime's estimators run causally over it), placed as the runtime
+    places it (``runtime.stages``, one implementation): as the moving start / acquisition decides
+    (``start_plan``: a walker with ``PipelineConfig.start_velocity`` of Kin's least-squares velocities over
+    the last 0.33 s, a standing person at rest tipped over a standing stance) or, a share
+    ``runtime_reset_fall_share`` of them, as the fall reset does (``reset_plan``: slower than
+    ``reset_balance_speed`` tipped over its feet at rest, else ``reset_velocity`` of Kin's last velocity),
+    lifted clear of the floor; ``env.rest_grace_steps`` applies.  The other episodes start by RSI or
+    ``env.rest_start``.  Session 16: 87 of the committed student's 104 falls on the harness's walks came 10-50
+    ticks after such a placement, while training started from the reference state (RSI) or from the
+    reference pose with Gaussian errors (``env.rest_noise``).  Kin over a 300-frame stream costs ~0.6-1.1 s
+    (session 4's Kin: ~6 s); the streams are built with it on first use."""
+    runtime_reset_fall_share: float = 0.5
+    """Of the ``runtime_reset`` episodes, the share placed as a fall reset (the others as a start)."""
 
 
 @dataclass

@@ -84,6 +84,45 @@ def student_targets(actions: np.ndarray) -> np.ndarray:
     return sk.ACTION_OFFSET + sk.ACTION_SCALE * np.clip(actions, -1.0, 1.0)
 
 
+def runtime_placement(kin_pose: tuple, t: int, dt: float, fall: bool = False, cfg=None):
+    """Where the runtime would put the humanoid at tick ``t`` of a stream whose Kin estimate shown at each
+    tick is ``kin_pose`` = (root_pos (T, 3), root_quat (T, 4), hinges (T, 69)), held over frames without a
+    new one: Kin's pose of tick ``t`` and the keywords of ``ShadowSim.place`` (``balance`` and velocities),
+    decided by the runtime's own ``runtime.stages`` functions on Kin's history as the runtime keeps it
+    (``KinMotion``: the distinct estimates of the last 0.33 s, stamped with the tick they arrived on).
+    ``fall``: a fall reset of a tracked person (``reset_plan``); else the start (``start_plan`` once the
+    moving start decides: a walker re-placed with ``start_velocity`` of Kin's velocities, otherwise the
+    acquisition's placement at rest over a standing stance).  ``cfg``: the ``PipelineConfig`` whose reset /
+    start settings apply (default: the runtime's defaults)."""
+    from physhmr.runtime.pipeline import PipelineConfig
+    from physhmr.runtime.stages import KinMotion, Pose, START_SETTLE_S, reset_plan, start_plan
+
+    cfg = cfg or PipelineConfig()
+    pos, quat, hinges = kin_pose
+    motion = KinMotion()
+    window = int(np.ceil(motion.window_s / dt)) + 1
+    distinct: list[tuple[float, Pose]] = []
+    for j in range(max(0, t - window), t + 1):
+        if not np.isfinite(hinges[j, 0]) or (distinct and np.array_equal(hinges[j], distinct[-1][1].hinges)):
+            continue
+        distinct.append((j * dt, Pose(np.asarray(pos[j], np.float64), np.asarray(quat[j], np.float64),
+                                      np.asarray(hinges[j], np.float64))))
+        motion.push(*distinct[-1])
+    here = Pose(np.asarray(pos[t], np.float64), np.asarray(quat[t], np.float64), np.asarray(hinges[t], np.float64))
+    if fall:
+        last_two = None
+        if len(distinct) >= 2:
+            (ta, a), (tb, b) = distinct[-2:]
+            last_two = (a, b, tb - ta)
+        return here, reset_plan(True, motion.speed(), last_two, cfg.reset_balance_speed, cfg.reset_velocity)
+    plan = None
+    if motion.newest_t is not None:
+        plan = start_plan(motion, motion.newest_t - START_SETTLE_S, cfg.reset_balance_speed, cfg.start_velocity)
+    if not isinstance(plan, dict):  # standing (or unknown): the acquisition's placement stays
+        plan = reset_plan(False, None, None, cfg.reset_balance_speed, cfg.reset_velocity)
+    return here, plan
+
+
 class StudentEnv(ImitationEnv):
     def __init__(self, bank: ReferenceBank, cfg: EnvConfig, reward: RewardConfig, student: StudentSettings,
                  weights: StudentRewardConfig, teacher: Teacher, streams, seed: int = 0,
@@ -111,7 +150,13 @@ class StudentEnv(ImitationEnv):
         self.amp_hist = np.zeros((self.n, obs_spec.AMP_WINDOW, obs_spec.AMP_FRAME.size), np.float32)
         self.dt = PHYSICS_SPEC.control_dt
         self.runtime_resets = 0
-        """Episodes started from a runtime-style reset (``student.runtime_reset``) so far."""
+        """Episodes started where the runtime puts the humanoid (``student.runtime_reset``) so far."""
+        self.runtime_moving = 0
+        """Of them, those placed with Kin's velocities (a moving start or a moving fall reset)."""
+        for name in ("runtime_reset", "runtime_reset_fall_share"):
+            v = getattr(student, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"student.{name} must be a share in [0, 1], got {v}")
 
     # ------------------------------------------------------------------ reset
     def _reset_envs(self, ids: np.ndarray) -> None:
@@ -130,24 +175,29 @@ class StudentEnv(ImitationEnv):
         self.amp_hist[ids] = self.real_amp[window_indices(self.bank, self.clip[ids], self.frame[ids])]
 
     def _runtime_reset(self, ids: np.ndarray) -> None:
-        """Start ``ids`` as the runtime restarts the humanoid after a fall: Kin's pose of this tick from the
-        episode's stream, at rest, lifted clear of the floor (envs where Kin has no estimate yet keep RSI)."""
-        rows = []
+        """Start ``ids`` where the runtime puts the humanoid (``student.runtime_reset``): Kin's pose of this
+        tick from the episode's stream, placed by ``runtime_placement`` (envs where Kin has no estimate yet
+        keep their start)."""
+        from physhmr.sim.shadow import balanced_root
+
+        share = self.student_cfg.runtime_reset_fall_share
         for i in ids:
             kp = self.stream[i].kin_pose
             if kp is None:
                 raise RuntimeError("student.runtime_reset > 0 needs streams built with kin_pose=True")
             t = min(int(self.frame[i]), len(kp[2]) - 1)
-            if np.isfinite(kp[2][t, 0]):
-                rows.append((i, kp[0][t], kp[1][t], kp[2][t]))
-        if not rows:
-            return
-        sel = np.array([r[0] for r in rows])
-        pos = np.array([r[1] for r in rows], np.float64)
-        quat = np.array([r[2] for r in rows], np.float64)
-        hinges = np.clip(np.array([r[3] for r in rows], np.float64), sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
-        self.start_at_rest(sel, pos, quat, hinges)
-        self.runtime_resets += len(sel)
+            if not np.isfinite(kp[2][t, 0]):
+                continue
+            pose, plan = runtime_placement(kp, t, self.dt, fall=bool(self.rng.random() < share))
+            hinges = np.clip(pose.hinges, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
+            pos, quat = pose.root_pos, pose.root_quat
+            balance = plan.pop("balance")
+            if balance:
+                pos, quat = balanced_root(self.sim.model, pos, quat, hinges, require_stance=balance == "stance")
+            self.start_at_rest(np.array([i]), pos[None], quat[None], hinges[None],
+                               **{k: np.asarray(v, np.float64)[None] for k, v in plan.items()})
+            self.runtime_resets += 1
+            self.runtime_moving += int("hinge_vel" in plan)
 
     # ------------------------------------------------------------------ observations
     def stream_inputs(self, ids: np.ndarray | None = None):
