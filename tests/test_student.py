@@ -530,7 +530,8 @@ def test_student_config_rejects_unknown_fields():
 
 
 @pytest.mark.parametrize("path", sorted((REPO / "configs" / "student_ablations").glob("*.toml"))
-                         + [REPO / "configs" / "student.toml", REPO / "configs" / "student_causal.toml"],
+                         + [REPO / "configs" / "student.toml", REPO / "configs" / "student_causal.toml",
+                            REPO / "configs" / "student_runtime_start.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -540,6 +541,11 @@ def test_student_configs_load(path):
         assert cfg.student.teacher_causal and list(cfg.student.stream_delay_ticks) == [1, 2]
         assert cfg.student.teacher_checkpoint == "policies/teacher_causal/checkpoint.pt"
         assert cfg.run.out_dir == "runs/student_causal"
+    if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
+        base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
+        assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
+        assert cfg.student.teacher_checkpoint == base.student.teacher_checkpoint
+        assert cfg.run.out_dir == "runs/student_rr" and cfg.run.seed_checkpoint == "policies/default/checkpoint.pt"
 
 
 # ----------------------------------------------------------------------------- runner, export, runtime
