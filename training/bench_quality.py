@@ -193,10 +193,9 @@ def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int | Se
         for m, run in runners.items():
             t0 = time.perf_counter()
             before, starts, early = getattr(run, "resets", 0), getattr(run, "starts", 0), getattr(run, "early", 0)
-            run.fall_ticks = []
             pred = run(st)
             timing[m] += time.perf_counter() - t0
-            falls = getattr(run, "fall_ticks", [])  # physics rows: (tick, ticks since the last placement) per fall
+            falls = getattr(run, "fall_ticks", [])  # physics rows (set per run): (tick, ticks since the last placement)
             rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps),
                          "resets": getattr(run, "resets", 0) - before,  # physics rows: fall resets
                          "moving_starts": getattr(run, "starts", 0) - starts,
@@ -240,12 +239,9 @@ def summarise(rows: list[dict]) -> list[dict]:
         row["fell_pct"] = 100 * float(np.mean([r.get("resets", 0) > 0 for r in mine]))
         row["moving_starts"] = int(sum(r.get("moving_starts", 0) for r in mine))
         row["early_falls"] = int(sum(r.get("early_falls", 0) for r in mine))
-        first = [r.get("first_fall_tick", math.nan) for r in mine]
-        first = [f for f in first if np.isfinite(f)]
-        row["first_fall_tick"] = float(np.median(first)) if first else math.nan  # median over the runs with a fall
-        after = [r.get("fall_after_placement", math.nan) for r in mine]
-        after = [f for f in after if np.isfinite(f)]
-        row["fall_after_placement"] = float(np.median(after)) if after else math.nan
+        for k in ("first_fall_tick", "fall_after_placement"):  # medians over the runs with a fall
+            v = [x for x in (r.get(k, math.nan) for r in mine) if np.isfinite(x)]
+            row[k] = float(np.median(v)) if v else math.nan
         k = sum(bool(r["success_pa100"]) for r in mine)
         row["sr_pa100_lo"], row["sr_pa100_hi"] = wilson_interval(k, len(mine))
         mp = np.array([r["mpjpe"] for r in mine], np.float64)

@@ -183,8 +183,8 @@ class ImitationEnv:
         """Put ``ids`` at rest (or at the ``velocities`` given: ``root_linvel``, ``root_angvel``,
         ``hinge_vel`` as for ``VecShadowSim.reset``), lifted clear of the floor like a fall reset, in their
         current pose or the one given (the student's runtime-style resets), those where ``balance`` (per id)
-        tipped over their feet first (``sim.shadow.balanced_root``); the distance termination waits
-        ``env.rest_grace_steps``."""
+        tipped over their feet first (``sim.shadow.balanced_root``; ``"stance"``: only a standing stance, as
+        ``ShadowSim.place``); the distance termination waits ``env.rest_grace_steps``."""
         from physhmr.sim.shadow import balanced_root, lifted_root
 
         ids = np.asarray(ids, np.int64)
@@ -193,10 +193,12 @@ class ImitationEnv:
         pos = self.sim.root_pos[ids] if root_pos is None else np.asarray(root_pos, np.float64)
         quat = self.sim.root_quat[ids] if root_quat is None else np.asarray(root_quat, np.float64)
         hinges = self.sim.hinge_pos[ids] if hinges is None else np.asarray(hinges, np.float64)
-        if balance is not None and np.any(balance):
+        if balance is not None and any(balance):
             pos, quat = pos.copy(), quat.copy()
-            for j in np.nonzero(balance)[0]:
-                pos[j], quat[j] = balanced_root(self.sim.model, pos[j], quat[j], hinges[j])
+            for j, b in enumerate(balance):
+                if b:
+                    pos[j], quat[j] = balanced_root(self.sim.model, pos[j], quat[j], hinges[j],
+                                                    require_stance=isinstance(b, str) and b == "stance")
         self.sim.reset(ids, pos, quat, hinges)
         self.sim.reset(ids, lifted_root(pos, self.sim.site_pos[ids][:, :, 2].min(-1)), quat, hinges, **velocities)
         self.grace[ids] = self.cfg.rest_grace_steps

@@ -101,14 +101,16 @@ def runtime_placement(kin_pose: tuple, t: int, dt: float, fall: bool = False, cf
     pos, quat, hinges = kin_pose
     motion = KinMotion()
     window = int(np.ceil(motion.window_s / dt)) + 1
+    def pose_at(j: int) -> Pose:
+        return Pose(np.asarray(pos[j], np.float64), np.asarray(quat[j], np.float64), np.asarray(hinges[j], np.float64))
+
     distinct: list[tuple[float, Pose]] = []
     for j in range(max(0, t - window), t + 1):
         if not np.isfinite(hinges[j, 0]) or (distinct and np.array_equal(hinges[j], distinct[-1][1].hinges)):
             continue
-        distinct.append((j * dt, Pose(np.asarray(pos[j], np.float64), np.asarray(quat[j], np.float64),
-                                      np.asarray(hinges[j], np.float64))))
+        distinct.append((j * dt, pose_at(j)))
         motion.push(*distinct[-1])
-    here = Pose(np.asarray(pos[t], np.float64), np.asarray(quat[t], np.float64), np.asarray(hinges[t], np.float64))
+    here = pose_at(t)
     if fall:
         last_two = None
         if len(distinct) >= 2:
@@ -178,8 +180,6 @@ class StudentEnv(ImitationEnv):
         """Start ``ids`` where the runtime puts the humanoid (``student.runtime_reset``): Kin's pose of this
         tick from the episode's stream, placed by ``runtime_placement`` (envs where Kin has no estimate yet
         keep their start)."""
-        from physhmr.sim.shadow import balanced_root
-
         share = self.student_cfg.runtime_reset_fall_share
         for i in ids:
             kp = self.stream[i].kin_pose
@@ -190,12 +190,9 @@ class StudentEnv(ImitationEnv):
                 continue
             pose, plan = runtime_placement(kp, t, self.dt, fall=bool(self.rng.random() < share))
             hinges = np.clip(pose.hinges, sk.HINGE_LIMITS[:, 0], sk.HINGE_LIMITS[:, 1])
-            pos, quat = pose.root_pos, pose.root_quat
             balance = plan.pop("balance")
-            if balance:
-                pos, quat = balanced_root(self.sim.model, pos, quat, hinges, require_stance=balance == "stance")
-            self.start_at_rest(np.array([i]), pos[None], quat[None], hinges[None],
-                               **{k: np.asarray(v, np.float64)[None] for k, v in plan.items()})
+            self.start_at_rest(np.array([i]), pose.root_pos[None], pose.root_quat[None], hinges[None],
+                               balance=[balance], **{k: np.asarray(v, np.float64)[None] for k, v in plan.items()})
             self.runtime_resets += 1
             self.runtime_moving += int("hinge_vel" in plan)
 
