@@ -172,6 +172,64 @@ def test_stream_cache_equals_the_streaming_encoder():
     assert not np.allclose(other.feature, so.feature)  # another camera/noise seed, another stream
 
 
+@needs_encoder
+def test_stream_disk_cache_reads_back_what_was_built_and_never_a_stale_stream(tmp_path):
+    """A stream read from the disk cache equals the built one (every array, Kin's pose and root included);
+    other settings miss; a damaged file is rebuilt; a source edit changes the fingerprint."""
+    from physhmr.runtime.encoder import CausalEncoder
+    from physhmr.training.student_streams import STREAM_SOURCES, StreamCache, source_fingerprint
+
+    clip = procedural.walk(2.0)
+    enc = CausalEncoder(ENCODER)
+    disk = tmp_path / "cache"
+    a = StreamCache([clip], enc, 2, seed=5, root_estimate=True, kin_pose=True, disk=disk)
+    so = a.get(0, 1)
+    assert a.built == 1 and a.disk.writes == 1 and a.disk.hits == 0
+    files = list(disk.rglob("*.npz"))
+    assert len(files) == 1 and clip.name in files[0].name and not list(disk.rglob("*.tmp"))
+    b = StreamCache([clip], enc, 2, seed=5, root_estimate=True, kin_pose=True, disk=disk)
+    back = b.get(0, 1)
+    assert b.built == 0 and b.disk.hits == 1 and back.key == so.key and back.delay == so.delay
+    for k in ("feature", "root_rot_next_cam", "ray_px", "ray_conf", "K", "T_hat_c2w", "root_estimate"):
+        np.testing.assert_array_equal(getattr(back, k), getattr(so, k), err_msg=k)
+        assert getattr(back, k).dtype == getattr(so, k).dtype
+    for x, y in zip(back.kin_pose, so.kin_pose):
+        np.testing.assert_array_equal(x, y)
+    # another stream seed, other outputs, another clip: not this stream
+    for kw in ({"seed": 6, "root_estimate": True, "kin_pose": True}, {"seed": 5}):
+        c = StreamCache([clip], enc, 2, disk=disk, **kw)
+        assert c.disk.fingerprint != a.disk.fingerprint
+        c.get(0, 1)
+        assert c.built == 1 and c.disk.hits == 0
+    other = procedural.walk(2.0, speed=0.8)
+    other.name = clip.name
+    c = StreamCache([other], enc, 2, seed=5, root_estimate=True, kin_pose=True, disk=disk)
+    c.get(0, 1)
+    assert c.built == 1 and c.disk.hits == 0  # same name, other motion
+    # a damaged file is rebuilt and replaced
+    files[0].write_bytes(b"not an npz")
+    d = StreamCache([clip], enc, 2, seed=5, root_estimate=True, kin_pose=True, disk=disk)
+    np.testing.assert_array_equal(d.get(0, 1).feature, so.feature)
+    assert d.built == 1 and d.disk.writes == 1
+    # the fingerprint covers the sources a stream depends on
+    root = tmp_path / "pkg"
+    for rel in ("sim/skeleton.py", "training/synthetic.py"):
+        (root / rel).parent.mkdir(parents=True, exist_ok=True)
+        (root / rel).write_text("x = 1\n")
+    f0 = source_fingerprint(root, STREAM_SOURCES)
+    (root / "training/synthetic.py").write_text("x = 2\n")
+    assert source_fingerprint(root, STREAM_SOURCES) != f0
+
+
+def test_stream_cache_setting_names_a_folder_beside_the_run():
+    from physhmr.training.student import _stream_cache_dir
+
+    assert _stream_cache_dir("", "runs/student") is None
+    assert _stream_cache_dir("auto", "/tmp/x/runs/student") == Path("/tmp/x/runs/stream_cache")
+    assert _stream_cache_dir("/tmp/y", "runs/student") == Path("/tmp/y")
+    assert StudentConfig().student.stream_cache == "auto"
+
+
 # ----------------------------------------------------------------------------- teacher + env
 
 
@@ -580,9 +638,13 @@ def test_runner_distils_resumes_exports_and_the_runtime_runs_it(tmp_path, monkey
     r.save_checkpoint()
     r2 = StudentRunner(cfg, resume=True, clips=clips(), quiet=True)
     assert r2.iteration == 13 and r2.steps == r.steps
+    # the resumed run reads the first run's streams back from runs' stream_cache instead of building them
+    assert r.streams.disk.dir.parent == tmp_path / "stream_cache" and r.streams.disk.writes == r.streams.built > 0
     for a, b in zip(r.model.state_dict().values(), r2.model.state_dict().values()):
         assert torch.equal(a, b)
-    assert r2.iterate()["phase"] == "ppo"
+    row2 = r2.iterate()
+    assert r2.streams.built == 0 and row2["streams_from_disk"] > 0 and row2["streams_built"] == 0
+    assert row2["phase"] == "ppo"
     # export: the bundle loads, matches torch, carries the contract, and drives the runtime in v2a
     folder = export_from_runner(r2, tmp_path / "default", metrics={"note": "test"})
     import json

@@ -39,16 +39,16 @@ def kin_ticks(ctx, stream) -> list:
     from physhmr.runtime.encoder import CausalEncoder
     from physhmr.runtime.kin import KinematicEstimator, default_config
 
-    from .bench_quality import _camera, _pose_frames
+    from .synthetic import pose_frame, runtime_camera
 
-    kin = KinematicEstimator(_camera(stream), ctx.kin_config or default_config())
+    kin = KinematicEstimator(runtime_camera(stream), ctx.kin_config or default_config())
     enc = CausalEncoder(ctx.encoder_path) if ctx.encoder_path is not None else None
     per_frame = []
     for t in range(len(stream.found)):
         if not stream.received[t]:
             per_frame.append(None)
             continue
-        pr = _pose_frames(stream, t)
+        pr = pose_frame(stream, t)
         eo = enc.step(pr, stream.K, float(stream.dt[t])) if enc is not None else None
         per_frame.append(kin.update(pr, t / ctx.fps, encoder_out=eo if pr.found else None))
     held, last = [], per_frame[0]

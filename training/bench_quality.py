@@ -31,7 +31,6 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -65,15 +64,6 @@ class Context:
     """Physics rows: the early fall test's margin (m; the runtime's ``fall_head_drop``, ``stages.FallWatch``; 0: off)."""
 
 
-def _pose_frames(stream, t: int) -> SimpleNamespace:
-    return SimpleNamespace(found=bool(stream.found[t]), landmarks_px=stream.landmarks_px[t],
-                           confidence=stream.confidence[t], world=stream.world[t])
-
-
-def _camera(stream) -> SimpleNamespace:
-    return SimpleNamespace(K=stream.K, T_hat_c2w=stream.T_hat_c2w)
-
-
 def _tick_output(per_frame: list[np.ndarray | None], received: np.ndarray, delay: int) -> np.ndarray:
     """Tick t shows the estimate of the newest received frame <= t - delay (held over drops)."""
     T = len(received)
@@ -95,6 +85,8 @@ def kin_method(ctx: Context, use_encoder: bool = False, refine: bool = True) -> 
 
     from physhmr.runtime.kin import KinematicEstimator, default_config
 
+    from .synthetic import pose_frame, runtime_camera
+
     enc = None
     if use_encoder:
         from physhmr.runtime.encoder import CausalEncoder
@@ -107,7 +99,7 @@ def kin_method(ctx: Context, use_encoder: bool = False, refine: bool = True) -> 
         cfg = ctx.kin_config or default_config()
         if not refine:
             cfg = dataclasses.replace(cfg, encoder_ik_iterations=0)
-        kin = KinematicEstimator(_camera(stream), cfg)
+        kin = KinematicEstimator(runtime_camera(stream), cfg)
         if enc is not None:
             enc.reset()
         frames: list[np.ndarray | None] = []
@@ -115,7 +107,7 @@ def kin_method(ctx: Context, use_encoder: bool = False, refine: bool = True) -> 
             if not stream.received[t]:
                 frames.append(None)
                 continue
-            pr = _pose_frames(stream, t)
+            pr = pose_frame(stream, t)
             eo = enc.step(pr, stream.K, float(stream.dt[t])) if enc is not None else None
             frames.append(kin.update(pr, t / ctx.fps, encoder_out=eo if pr.found else None).body_pos)
         return _tick_output(frames, stream.received, stream.delay)

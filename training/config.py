@@ -278,6 +278,11 @@ class StudentSettings:
     """Seed of the streams (the encoder's data used 1 and 1001, the benchmark 90210)."""
     max_streams: int = 2048
     """Streams kept in memory (least recently used dropped)."""
+    stream_cache: str = "auto"
+    """Folder that keeps built streams on disk across runs (``student_streams.StreamDiskCache``; a run
+    start otherwise rebuilds its ~2,000 streams, ~25 min with Kin's estimates): "auto" is
+    ``stream_cache`` beside the run's folder (runs/stream_cache for runs/student), "" keeps them in
+    memory only."""
     stream_delay_ticks: list[int] = field(default_factory=lambda: [1, 2])
     """The training streams' observation delay (ticks, drawn per stream from [lo, hi]; ``synthetic.Noise``):
     the student sees the newest frame <= t - delay while its target is the teacher's for the reference at

@@ -93,6 +93,15 @@ def real_amp_windows(bank: ReferenceBank) -> np.ndarray:
     return window_indices(bank, clips[keep], frames[keep])
 
 
+def _stream_cache_dir(setting: str, out_dir: str) -> Path | None:
+    """``student.stream_cache`` as a folder (None: memory only)."""
+    if not setting:
+        return None
+    if setting == "auto":
+        return resolve(out_dir).parent / "stream_cache"
+    return resolve(setting)
+
+
 class StudentRunner(RunnerBase):
     progress_keys = {"ph": "phase", "β": "beta", "R": "reward/total", "len": "episode/length",
                      "dist": "distill/rmse_rad", "sps": "steps_per_s"}
@@ -122,7 +131,8 @@ class StudentRunner(RunnerBase):
                                    noise=_stream_noise(cfg.student.stream_delay_ticks),
                                    max_streams=cfg.student.max_streams,
                                    seed=cfg.student.stream_seed, root_estimate=cfg.student.guidance == "root3d",
-                                   kin_pose=cfg.student.runtime_reset > 0)
+                                   kin_pose=cfg.student.runtime_reset > 0,
+                                   disk=_stream_cache_dir(cfg.student.stream_cache, cfg.run.out_dir))
         self.env = StudentEnv(self.bank, cfg.env, cfg.reward, cfg.student, cfg.weights, self.teacher, self.streams,
                               seed=cfg.run.seed)
         n = cfg.env.num_envs
@@ -291,7 +301,8 @@ class StudentRunner(RunnerBase):
         row = {"iteration": self.iteration, "steps": self.steps, "wall_s": round(self.wall, 2), "phase": phase,
                "beta": round(beta, 4), "teacher_share": round(teacher_share / H, 4),
                "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
-               "update_s": round(t2 - t1, 3), "streams_built": self.streams.built}
+               "update_s": round(t2 - t1, 3), "streams_built": self.streams.built,
+               "streams_from_disk": self.streams.disk.hits if self.streams.disk is not None else 0}
         row.update(rollout_columns(terms_sum, H, eps, success))
         row.update({k: round(float(v), 6) for k, v in logs.items()})
         row["mem/max_rss_mb"] = max_rss_mb()

@@ -18,9 +18,13 @@ No ground truth enters: the targets of the stream are never read here.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import os
 import zlib
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -92,9 +96,9 @@ def kin_per_frame(st, enc: dict, kin_config=None) -> tuple[np.ndarray, np.ndarra
     from physhmr.runtime.kin import EncoderPose, KinematicEstimator, default_config
     from physhmr.sim.physics_spec import PHYSICS_SPEC
 
-    from .bench_quality import _camera, _pose_frames
+    from .synthetic import pose_frame, runtime_camera
 
-    kin = KinematicEstimator(_camera(st), kin_config or default_config())
+    kin = KinematicEstimator(runtime_camera(st), kin_config or default_config())
     T = len(st.received)
     pos, quat, hinges = np.full((T, 3), np.nan), np.full((T, 4), np.nan), np.full((T, sk.NUM_HINGES), np.nan)
     row = -1
@@ -104,7 +108,7 @@ def kin_per_frame(st, enc: dict, kin_config=None) -> tuple[np.ndarray, np.ndarra
                 pos[t], quat[t], hinges[t] = pos[t - 1], quat[t - 1], hinges[t - 1]
             continue
         row += 1
-        pr = _pose_frames(st, t)
+        pr = pose_frame(st, t)
         eo = EncoderPose(enc["root_rot"][row], enc["local_rot"][row]) if pr.found else None
         f = kin.update(pr, t * PHYSICS_SPEC.control_dt, encoder_out=eo)
         pos[t], quat[t], hinges[t] = f.root_pos, f.root_quat, f.hinges
@@ -142,13 +146,130 @@ def stream_obs(st, encoder, key: tuple = (), root_estimate: bool = False, kin_po
                      root_estimate=root, kin_pose=pose)
 
 
+PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+STREAM_SOURCES = ("sim", "runtime/kin.py", "runtime/camera.py", "runtime/encoder.py", "runtime/pose.py",
+                  "runtime/synthetic_view.py", "runtime/configs/kin.toml", "training/synthetic.py",
+                  "training/noise_model.py", "training/student_streams.py")
+"""The package files a stream's contents depend on (relative to the package root): any change to one of
+them changes the disk cache's fingerprint, so a stale stream is never read back."""
+
+_ARRAYS = ("feature", "root_rot_next_cam", "ray_px", "ray_conf", "K", "T_hat_c2w")
+
+
+def _digest(h, obj) -> None:
+    """Feed ``obj`` (dataclasses, arrays, containers, scalars) into hash ``h`` unambiguously."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        h.update(f"<{type(obj).__qualname__}".encode())
+        for f in dataclasses.fields(obj):
+            h.update(f.name.encode())
+            _digest(h, getattr(obj, f.name))
+        h.update(b">")
+    elif isinstance(obj, np.ndarray):
+        a = np.ascontiguousarray(obj)
+        h.update(f"<a{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    elif isinstance(obj, dict):
+        h.update(b"<d")
+        for k in sorted(obj, key=str):
+            _digest(h, str(k))
+            _digest(h, obj[k])
+        h.update(b">")
+    elif isinstance(obj, (list, tuple)):
+        h.update(f"<l{len(obj)}".encode())
+        for v in obj:
+            _digest(h, v)
+    else:
+        h.update(f"<{type(obj).__name__}:{obj!r}>".encode())
+
+
+def source_fingerprint(root: Path = PACKAGE_ROOT, sources=STREAM_SOURCES) -> str:
+    """sha256 over the stream-defining package files (``STREAM_SOURCES``; folders: their ``*.py``)."""
+    h = hashlib.sha256()
+    for rel in sources:
+        p = root / rel
+        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
+        for f in files:
+            if f.is_file():
+                h.update(str(f.relative_to(root)).encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+def clip_fingerprint(clip) -> str:
+    """Short hash of a clip's motion (name, rate and every array)."""
+    h = hashlib.sha256()
+    _digest(h, [clip.name, float(clip.fps)] + [getattr(clip, k) for k in
+                                                 ("root_pos", "root_quat", "hinges", "site_pos", "body_pos")])
+    return h.hexdigest()[:16]
+
+
+class StreamDiskCache:
+    """Built streams kept on disk between runs, one ``.npz`` per stream in a folder named by the fingerprint
+    of everything a stream depends on: the encoder model's bytes, the noise and camera settings, the
+    stream seed, the extra outputs asked for, Kin's shipped configuration and the package sources
+    (``STREAM_SOURCES``); file names carry the clip's own fingerprint.  Building a stream with Kin's
+    per-tick estimate costs ~0.3-1 s, so a run's ~2,000 streams cost ~25 min at its start without it.
+    Writes are atomic (a crashed run leaves no half file); an unreadable file is rebuilt and replaced."""
+
+    def __init__(self, root: str | Path, encoder, noise, cams, seed: int, root_estimate: bool, kin_pose: bool):
+        from physhmr.runtime.kin import default_config
+
+        h = hashlib.sha256()
+        enc_path = getattr(encoder, "path", None)
+        if enc_path is None or not Path(enc_path).is_file():
+            raise ValueError(f"stream disk cache: the encoder has no model file to fingerprint ({enc_path!r})")
+        h.update(Path(enc_path).read_bytes())
+        _digest(h, [noise, cams, int(seed), bool(root_estimate), bool(kin_pose), default_config(),
+                    source_fingerprint()])
+        self.fingerprint = h.hexdigest()[:20]
+        self.dir = Path(root) / self.fingerprint
+        self.hits = 0
+        self.writes = 0
+
+    def path(self, clip, key: tuple) -> Path:
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in clip.name)[:80]
+        return self.dir / f"{safe}-{clip_fingerprint(clip)}-{'_'.join(str(int(k)) for k in key)}.npz"
+
+    def load(self, clip, key: tuple) -> StreamObs | None:
+        p = self.path(clip, key)
+        if not p.is_file():
+            return None
+        try:
+            with np.load(p) as z:
+                arr = {k: z[k] for k in _ARRAYS}
+                root = z["root_estimate"] if "root_estimate" in z else None
+                pose = tuple(z[k] for k in ("kin_root_pos", "kin_root_quat", "kin_hinges")) if "kin_hinges" in z \
+                    else None
+                delay = int(z["delay"])
+        except Exception:  # noqa: BLE001 - a damaged file is rebuilt and replaced
+            return None
+        self.hits += 1
+        return StreamObs(key=(clip.name,) + tuple(key), delay=delay, root_estimate=root, kin_pose=pose, **arr)
+
+    def save(self, clip, key: tuple, so: StreamObs) -> None:
+        p = self.path(clip, key)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        out = {k: getattr(so, k) for k in _ARRAYS}
+        out["delay"] = np.int64(so.delay)
+        if so.root_estimate is not None:
+            out["root_estimate"] = so.root_estimate
+        if so.kin_pose is not None:
+            out.update(kin_root_pos=so.kin_pose[0], kin_root_quat=so.kin_pose[1], kin_hinges=so.kin_pose[2])
+        tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+        with open(tmp, "wb") as f:
+            np.savez(f, **out)
+        os.replace(tmp, p)
+        self.writes += 1
+
+
 class StreamCache:
     """Streams per (clip, camera, noise seed), built on first use and kept (least recently used out
-    beyond ``max_streams``)."""
+    beyond ``max_streams``); with ``disk`` (a folder) also kept on disk across runs
+    (:class:`StreamDiskCache`)."""
 
     def __init__(self, clips, encoder, streams_per_clip: int, noise: Noise | None = None,
                  cams: CameraDistribution | None = None, max_streams: int = 2048, seed: int = 0,
-                 root_estimate: bool = False, kin_pose: bool = False):
+                 root_estimate: bool = False, kin_pose: bool = False, disk: str | Path | None = None):
         if streams_per_clip < 1:
             raise ValueError(f"student.streams_per_clip must be >= 1, got {streams_per_clip}")
         self.clips = list(clips)
@@ -162,6 +283,8 @@ class StreamCache:
         self.kin_pose = kin_pose
         self.cache: OrderedDict[tuple, StreamObs] = OrderedDict()
         self.built = 0
+        self.disk = None if disk is None else StreamDiskCache(disk, encoder, noise, cams, seed, root_estimate,
+                                                              kin_pose)
 
     def get(self, clip: int, k: int) -> StreamObs:
         key = (int(clip), int(k))
@@ -169,9 +292,14 @@ class StreamCache:
         if hit is not None:
             self.cache.move_to_end(key)
             return hit
-        so = build_stream_obs(self.clips[clip], (k, self.seed), self.encoder, self.cams, self.noise,
-                              root_estimate=self.root_estimate, kin_pose=self.kin_pose)
-        self.built += 1
+        c = self.clips[clip]
+        so = self.disk.load(c, (k, self.seed)) if self.disk is not None else None
+        if so is None:
+            so = build_stream_obs(c, (k, self.seed), self.encoder, self.cams, self.noise,
+                                  root_estimate=self.root_estimate, kin_pose=self.kin_pose)
+            self.built += 1
+            if self.disk is not None:
+                self.disk.save(c, (k, self.seed), so)
         self.cache[key] = so
         while len(self.cache) > self.max:
             self.cache.popitem(last=False)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -105,6 +106,17 @@ class Stream:
     def encoder_inputs(self) -> np.ndarray:
         """(T, 119) encoder inputs with the runtime's K (rows of dropped frames are never stepped)."""
         return encoder_input(self.landmarks_px, self.confidence, self.world, self.K, self.dt, self.found)
+
+
+def pose_frame(stream, t: int) -> SimpleNamespace:
+    """Frame ``t`` of ``stream`` as the runtime's estimators take a BlazePose result."""
+    return SimpleNamespace(found=bool(stream.found[t]), landmarks_px=stream.landmarks_px[t],
+                           confidence=stream.confidence[t], world=stream.world[t])
+
+
+def runtime_camera(stream) -> SimpleNamespace:
+    """The camera the runtime works with on ``stream``: its K guess and the static-camera estimate."""
+    return SimpleNamespace(K=stream.K, T_hat_c2w=stream.T_hat_c2w)
 
 
 def sample_camera(rng: np.random.Generator, dist: CameraDistribution, target_xy: np.ndarray, T: int, fps: float,
