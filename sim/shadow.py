@@ -44,6 +44,14 @@ NaN or huge accelerations only: a state it integrates into 20 km/s goes unflagge
 the quality harness: the avatar 600 m away for one tick)."""
 
 
+HINGE_BLOWUP_SPEED = 150.0
+"""rad/s: a hinge turning faster than this after a step is an explosion too (the mocap library's fastest
+hinge reaches 18.6 rad/s, a baseball pitcher's shoulder ~120): a limb can blow up while the root stays
+slow (seen in training from runtime-style placements: hinges at thousands of rad/s, energy terms of
+-1e12 that wrecked PPO's value function for the iterations after), and MuJoCo flags only accelerations
+beyond 1e10."""
+
+
 class SimulationDiverged(RuntimeError):
     """MuJoCo flagged an unstable simulation (NaN/Inf/huge accelerations)."""
 
@@ -137,7 +145,8 @@ class VecShadowSim:
 
         Returns a bool array (len(ids),): True where MuJoCo reported the simulation unstable
         during this step (MuJoCo then resets that simulation to the model's default pose) or where it
-        blew up (non-finite state, root faster than :data:`BLOWUP_SPEED`); the caller must reset it to a
+        blew up (non-finite state, root faster than :data:`BLOWUP_SPEED`, a hinge faster than
+        :data:`HINGE_BLOWUP_SPEED`); the caller must reset it to a
         pose of its choice — it is never hidden.
         """
         ids_arr = self._ids(ids)
@@ -160,6 +169,7 @@ class VecShadowSim:
         qv = self._qvel[ids_arr]
         blown = ~np.isfinite(self._qpos[ids_arr]).all(axis=1) | ~np.isfinite(qv).all(axis=1)
         blown |= np.einsum("ij,ij->i", qv[:, :3], qv[:, :3]) > BLOWUP_SPEED ** 2
+        blown |= np.abs(qv[:, HINGE_QVEL]).max(axis=1) > HINGE_BLOWUP_SPEED
         return diverged | blown
 
     def _warning_counts(self) -> np.ndarray:

@@ -238,6 +238,18 @@ def test_a_blow_up_mujoco_does_not_flag_is_reported():
     assert v._warning_counts().sum() == 0  # MuJoCo itself saw nothing wrong
 
 
+def test_a_limb_blowing_up_under_a_slow_root_is_reported():
+    from physhmr.sim.shadow import HINGE_BLOWUP_SPEED
+
+    v = VecShadowSim(2)
+    h = np.zeros((2, 69))
+    hv = np.zeros((2, 69))
+    hv[1, sk.HINGE_NAMES.index("L_Elbow_y")] = 4 * HINGE_BLOWUP_SPEED  # still ~380 rad/s a step later
+    v.reset(None, [[0, 0, 3.0]] * 2, [[1, 0, 0, 0]] * 2, h, hinge_vel=hv)
+    assert v.step(h).tolist() == [False, True]
+    assert np.linalg.norm(v.qvel[1, :3]) < 5.0 and v._warning_counts().sum() == 0  # root slow, MuJoCo silent
+
+
 def test_body_velocity_sensors_match_finite_differences():
     sim = ShadowSim()
     sim.reset_pose([0, 0, 1.5], [1, 0, 0, 0], np.zeros(69))

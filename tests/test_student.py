@@ -221,6 +221,25 @@ def test_stream_disk_cache_reads_back_what_was_built_and_never_a_stale_stream(tm
     assert source_fingerprint(root, STREAM_SOURCES) != f0
 
 
+def test_stream_sources_cover_every_module_the_stream_code_imports():
+    """The disk cache's fingerprint reads every package module a stream is built with (a fresh interpreter
+    imports the stream code and Kin, as building a stream does), so no edit can leave a stale stream."""
+    import json
+    import subprocess
+    import sys
+
+    from physhmr.training.student_streams import PACKAGE_ROOT, STREAM_SOURCES
+
+    code = ("import sys, json; import physhmr.training.student_streams, physhmr.runtime.kin, physhmr.sim.physics_spec;"
+            "print(json.dumps(sorted(m.__file__ for n, m in sys.modules.items() if n.startswith('physhmr.') "
+            "and getattr(m, '__file__', None) and not m.__file__.endswith('__init__.py'))))")
+    files = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                                      check=True).stdout)
+    root = PACKAGE_ROOT
+    rel = {str(Path(f).resolve().relative_to(root)) for f in files}
+    assert rel and not rel - set(STREAM_SOURCES), sorted(rel - set(STREAM_SOURCES))
+
+
 def test_stream_cache_setting_names_a_folder_beside_the_run():
     from physhmr.training.student import _stream_cache_dir
 

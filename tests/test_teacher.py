@@ -49,6 +49,24 @@ def test_env_shapes_rsi_and_zero_residual_tracks(bank):
     assert fails == 0  # the PD feed-forward base alone tracks a standing wave
 
 
+def test_an_exploded_env_earns_nothing_and_ends(bank):
+    """A limb blown up under a slow root (sim.shadow.HINGE_BLOWUP_SPEED): reported as diverged, its reward
+    terms zeroed (the logged terms are what PPO gets), its episode terminated; the others untouched."""
+    from physhmr.sim import skeleton as sk
+    from physhmr.sim.shadow import HINGE_BLOWUP_SPEED
+
+    cfg = _cfg("/tmp/unused")
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    hv = env.sim.hinge_vel
+    hv[3, sk.HINGE_NAMES.index("L_Elbow_y")] = 4 * HINGE_BLOWUP_SPEED
+    env.sim.reset([3], env.sim.root_pos[[3]], env.sim.root_quat[[3]], env.sim.hinge_pos[[3]], hinge_vel=hv[[3]])
+    obs, rew, done, info = env.step(np.zeros((8, 69)))
+    assert info["diverged"] == 1 and done[3] and info["terminated"][3] and rew[3] == 0.0
+    assert all(v[3] == 0.0 for v in info["terms"].values())
+    assert info["terms"]["pos"][np.arange(8) != 3].min() > 0 and not info["terminated"][np.arange(8) != 3].any()
+
+
 def test_step_observes_reset_envs_only_and_matches_a_full_observation(bank):
     """After auto-resets a step recomputes only the reset envs' rows; the result equals observing every
     env afresh, and the terminal observation is the pre-reset one (equal elsewhere)."""

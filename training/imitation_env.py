@@ -320,8 +320,9 @@ class ImitationEnv:
         g = self.bank.index(self.clip, self.frame)
         sim, ref = self.sim_state(), self.bank.state(g)
         terms = self.reward_terms(sim, ref)
+        if diverged.any():  # an exploded state earns nothing (its terms reach -1e12; the log shows what PPO gets)
+            terms = {k: np.where(diverged, 0.0, v) for k, v in terms.items()}
         reward = sum(terms.values())
-        reward = np.where(diverged, 0.0, reward)
         limit = self.cfg.termination_distance
         if self.cfg.rest_termination_distance > 0:  # rest starts may trail the reference by more
             limit = np.where(self.at_rest, self.cfg.rest_termination_distance, limit)

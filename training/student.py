@@ -233,6 +233,7 @@ class StudentRunner(RunnerBase):
         eps = []
         fakes = []
         teacher_share = 0.0
+        diverged = 0
         for t in range(cfg.ppo.horizon):
             s_obs, c_obs = self._tensors(self.obs)
             a, logp, v = self.ppo.act(s_obs, c_obs, value=not cfg.ppo.batched_values)
@@ -262,6 +263,7 @@ class StudentRunner(RunnerBase):
             for k, val in info["terms"].items():
                 terms_sum[k] = terms_sum.get(k, 0.0) + float(val.mean())
             eps += info["episodes"]
+            diverged += info["diverged"]
         t1 = time.perf_counter()
         last_s, last_c = self._tensors(self.obs)
         st = self.ppo.storage
@@ -304,6 +306,7 @@ class StudentRunner(RunnerBase):
                "update_s": round(t2 - t1, 3), "streams_built": self.streams.built,
                "streams_from_disk": self.streams.disk.hits if self.streams.disk is not None else 0}
         row.update(rollout_columns(terms_sum, H, eps, success))
+        row["sim/diverged"] = diverged
         row.update({k: round(float(v), 6) for k, v in logs.items()})
         row["mem/max_rss_mb"] = max_rss_mb()
         return row

@@ -147,11 +147,14 @@ def stream_obs(st, encoder, key: tuple = (), root_estimate: bool = False, kin_po
 
 
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
-STREAM_SOURCES = ("sim", "runtime/kin.py", "runtime/camera.py", "runtime/encoder.py", "runtime/pose.py",
+STREAM_SOURCES = tuple(f"sim/{m}.py" for m in ("bvh", "humanoid", "motion", "obs_spec", "physics_spec", "procedural",
+                                                "rays", "retarget", "rotations", "skeleton", "tomlconfig")) + (
+                  "runtime/blazepose_geometry.py", "runtime/kin.py", "runtime/camera.py", "runtime/encoder.py", "runtime/pose.py",
                   "runtime/synthetic_view.py", "runtime/configs/kin.toml", "training/synthetic.py",
                   "training/noise_model.py", "training/student_streams.py")
-"""The package files a stream's contents depend on (relative to the package root): any change to one of
-them changes the disk cache's fingerprint, so a stale stream is never read back."""
+"""The package files a stream's contents depend on (relative to the package root; the modules the stream
+code imports, not the physics: sim.shadow, sim.observations are not read): any change to one of them
+changes the disk cache's fingerprint, so a stale stream is never read back."""
 
 _ARRAYS = ("feature", "root_rot_next_cam", "ray_px", "ray_conf", "K", "T_hat_c2w")
 
