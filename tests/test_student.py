@@ -622,7 +622,8 @@ def test_student_configs_load(path):
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
         assert cfg.student.teacher_checkpoint == base.student.teacher_checkpoint
-        assert cfg.run.out_dir == "runs/student_rr" and cfg.run.seed_checkpoint == "policies/default/checkpoint.pt"
+        assert cfg.run.out_dir == "runs/student_rr" and cfg.run.seed_checkpoint == "policies/student_rr/checkpoint.pt"
+        assert (REPO / cfg.run.seed_checkpoint).is_file()  # its committed resume point
 
 
 # ----------------------------------------------------------------------------- runner, export, runtime
