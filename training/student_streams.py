@@ -148,10 +148,9 @@ def stream_obs(st, encoder, key: tuple = (), root_estimate: bool = False, kin_po
 
 PACKAGE_ROOT = Path(__file__).resolve().parent.parent
 STREAM_SOURCES = tuple(f"sim/{m}.py" for m in ("bvh", "humanoid", "motion", "obs_spec", "physics_spec", "procedural",
-                                                "rays", "retarget", "rotations", "skeleton", "tomlconfig")) + (
-                  "runtime/blazepose_geometry.py", "runtime/kin.py", "runtime/camera.py", "runtime/encoder.py", "runtime/pose.py",
-                  "runtime/synthetic_view.py", "runtime/configs/kin.toml", "training/synthetic.py",
-                  "training/noise_model.py", "training/student_streams.py")
+                                                "rays", "retarget", "rotations", "skeleton", "tomlconfig")) + tuple(
+    f"runtime/{m}.py" for m in ("blazepose_geometry", "camera", "encoder", "kin", "pose", "synthetic_view")) + (
+    "runtime/configs/kin.toml", "training/synthetic.py", "training/noise_model.py", "training/student_streams.py")
 """The package files a stream's contents depend on (relative to the package root; the modules the stream
 code imports, not the physics: sim.shadow, sim.observations are not read): any change to one of them
 changes the disk cache's fingerprint, so a stale stream is never read back."""
@@ -186,15 +185,13 @@ def _digest(h, obj) -> None:
 
 
 def source_fingerprint(root: Path = PACKAGE_ROOT, sources=STREAM_SOURCES) -> str:
-    """sha256 over the stream-defining package files (``STREAM_SOURCES``; folders: their ``*.py``)."""
+    """sha256 over the stream-defining package files (``STREAM_SOURCES``; an absent one, as a missing
+    ``kin.toml``, counts by its name only)."""
     h = hashlib.sha256()
     for rel in sources:
-        p = root / rel
-        files = sorted(p.rglob("*.py")) if p.is_dir() else [p]
-        for f in files:
-            if f.is_file():
-                h.update(str(f.relative_to(root)).encode())
-                h.update(f.read_bytes())
+        h.update(rel.encode())
+        if (root / rel).is_file():
+            h.update((root / rel).read_bytes())
     return h.hexdigest()
 
 
@@ -233,8 +230,8 @@ class StreamDiskCache:
         safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in clip.name)[:80]
         return self.dir / f"{safe}-{clip_fingerprint(clip)}-{'_'.join(str(int(k)) for k in key)}.npz"
 
-    def load(self, clip, key: tuple) -> StreamObs | None:
-        p = self.path(clip, key)
+    def load(self, p: Path, name: str, key: tuple) -> StreamObs | None:
+        """The stream in file ``p`` (``path``), None when there is none or it is unreadable."""
         if not p.is_file():
             return None
         try:
@@ -247,10 +244,9 @@ class StreamDiskCache:
         except Exception:  # noqa: BLE001 - a damaged file is rebuilt and replaced
             return None
         self.hits += 1
-        return StreamObs(key=(clip.name,) + tuple(key), delay=delay, root_estimate=root, kin_pose=pose, **arr)
+        return StreamObs(key=(name,) + tuple(key), delay=delay, root_estimate=root, kin_pose=pose, **arr)
 
-    def save(self, clip, key: tuple, so: StreamObs) -> None:
-        p = self.path(clip, key)
+    def save(self, p: Path, so: StreamObs) -> None:
         p.parent.mkdir(parents=True, exist_ok=True)
         out = {k: getattr(so, k) for k in _ARRAYS}
         out["delay"] = np.int64(so.delay)
@@ -295,14 +291,15 @@ class StreamCache:
         if hit is not None:
             self.cache.move_to_end(key)
             return hit
-        c = self.clips[clip]
-        so = self.disk.load(c, (k, self.seed)) if self.disk is not None else None
+        c, skey = self.clips[clip], (k, self.seed)
+        p = self.disk.path(c, skey) if self.disk is not None else None
+        so = self.disk.load(p, c.name, skey) if p is not None else None
         if so is None:
-            so = build_stream_obs(c, (k, self.seed), self.encoder, self.cams, self.noise,
+            so = build_stream_obs(c, skey, self.encoder, self.cams, self.noise,
                                   root_estimate=self.root_estimate, kin_pose=self.kin_pose)
             self.built += 1
-            if self.disk is not None:
-                self.disk.save(c, (k, self.seed), so)
+            if p is not None:
+                self.disk.save(p, so)
         self.cache[key] = so
         while len(self.cache) > self.max:
             self.cache.popitem(last=False)
