@@ -228,8 +228,8 @@ def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
     assert info["terminated"][:4].all() and not info["terminated"][4:].any()
     assert [e.rest for e in info["episodes"]] == [True] * 4  # logged as rest-start episodes
     from physhmr.training.runner import rollout_columns
-    row = rollout_columns({}, 1, info["episodes"], 0.0)
-    assert row["episode/rest_count"] == 4 and row["episode/rest_failed"] == 1.0
+    row = rollout_columns({}, 1, info["episodes"], 0.0, info["diverged"])
+    assert row["episode/rest_count"] == 4 and row["episode/rest_failed"] == 1.0 and row["sim/diverged"] == 0
     cfg.env.rest_termination_distance = 1e3  # rest starts may trail by more after the grace
     env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
     env.reset()

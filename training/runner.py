@@ -100,10 +100,10 @@ class Curriculum:
         return False
 
 
-def rollout_columns(terms_sum: dict[str, float], horizon: int, eps: list, success: float) -> dict:
+def rollout_columns(terms_sum: dict[str, float], horizon: int, eps: list, success: float, diverged: int) -> dict:
     """The log columns teacher and student share: per-step reward terms (means over the rollout),
-    their total, and the episodes that ended in it (mean length, recent success, count; of those that
-    began at rest: count and failed share, NaN when none ended)."""
+    their total, the episodes that ended in it (mean length, recent success, count; of those that
+    began at rest: count and failed share, NaN when none ended) and the env-steps that diverged."""
     row = {f"reward/{k}": round(v / horizon, 5) for k, v in terms_sum.items()}
     row["reward/total"] = round(sum(v / horizon for v in terms_sum.values()), 5)
     row["episode/length"] = round(float(np.mean([e.length for e in eps])), 2) if eps else float("nan")
@@ -112,6 +112,7 @@ def rollout_columns(terms_sum: dict[str, float], horizon: int, eps: list, succes
     rest = [e for e in eps if e.rest]
     row["episode/rest_count"] = len(rest)
     row["episode/rest_failed"] = round(float(np.mean([e.failed for e in rest])), 4) if rest else float("nan")
+    row["sim/diverged"] = int(diverged)
     return row
 
 
@@ -411,9 +412,8 @@ class TeacherRunner(RunnerBase):
         row = {"iteration": self.iteration, "steps": self.steps, "wall_s": round(self.wall, 2),
                "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
                "update_s": round(t2 - t1, 3), "stage": self.curriculum.stage, "active_clips": len(self.env.active)}
-        row.update(rollout_columns(terms_sum, cfg.ppo.horizon, eps, success))
+        row.update(rollout_columns(terms_sum, cfg.ppo.horizon, eps, success, diverged))
         row["curriculum/success"] = round(gate, 4)
-        row["sim/diverged"] = diverged
         row.update({k: round(v, 6) for k, v in logs.items()})
         row["mem/max_rss_mb"] = max_rss_mb()
         return row

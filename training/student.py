@@ -305,8 +305,7 @@ class StudentRunner(RunnerBase):
                "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
                "update_s": round(t2 - t1, 3), "streams_built": self.streams.built,
                "streams_from_disk": self.streams.disk.hits if self.streams.disk is not None else 0}
-        row.update(rollout_columns(terms_sum, H, eps, success))
-        row["sim/diverged"] = diverged
+        row.update(rollout_columns(terms_sum, H, eps, success, diverged))
         row.update({k: round(float(v), 6) for k, v in logs.items()})
         row["mem/max_rss_mb"] = max_rss_mb()
         return row
