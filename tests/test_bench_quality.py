@@ -67,7 +67,10 @@ def test_cli_registered():
 
     p = build_parser()
     a = p.parse_args(["bench", "quality", "--max-clips", "2"])
-    assert a.func is B._run_cli and a.max_clips == 2
+    assert a.func is B._run_cli and a.max_clips == 2 and a.placement == "kin"
+    assert p.parse_args(["bench", "quality", "--placement", "truth"]).placement == "truth"
+    assert not a.exact_keypoints and p.parse_args(["bench", "quality", "--exact-keypoints"]).exact_keypoints
+    assert set(B.PHYSICS_METHODS) <= set(B.METHODS)
 
 
 def test_tune_kin_never_makes_the_objective_worse(monkeypatch):
@@ -139,6 +142,54 @@ def test_harness_sim_uses_the_runtimes_early_fall_test():
                 break
         assert s.fall_ticks[1] == (t + u, u)
     assert first[0.3] < first[0.0]  # caught on the way down, not once on the floor
+
+
+def test_truth_placement_puts_the_avatar_in_the_clips_true_state():
+    """``--placement truth``: the start, the moving start and a fall reset happen when Kin's estimates decide, but
+    each puts the avatar in the clip's true state of that tick (pose and velocities); "kin" keeps Kin's."""
+    from types import SimpleNamespace
+
+    from physhmr.runtime.pipeline import PipelineConfig
+    from physhmr.sim import skeleton as sk
+    from physhmr.sim.rotations import quat_rotate_inv
+    from physhmr.training import bench_policies as BP
+
+    walk = procedural.walk(3.0)
+    cfg = PipelineConfig()
+    ctx = SimpleNamespace(reset_velocity=cfg.reset_velocity, reset_balance_speed=cfg.reset_balance_speed,
+                          start_velocity=cfg.start_velocity, fall_head_drop=cfg.fall_head_drop, placement="truth")
+    with pytest.raises(ValueError, match="clip"):
+        BP._sim_for(ctx)
+    with pytest.raises(ValueError, match="placement"):
+        BP._sim_for(SimpleNamespace(placement="oracle"), walk)
+    assert BP._sim_for(SimpleNamespace(**{**ctx.__dict__, "placement": "kin"}), walk).truth is None
+    s = BP._sim_for(ctx, walk)
+    lag = 5  # Kin: the walk 5 frames late, 2 cm off, the pose a little bent
+    def kin(t):
+        j = max(t - lag, 0)
+        return SimpleNamespace(root_pos=walk.root_pos[j] + [0.02, 0.0, 0.0], root_quat=walk.root_quat[j],
+                               hinges=walk.hinges[j] * 0.9, timestamp=j / 30.0)
+
+    def assert_true_state(j):
+        sim = s.sim
+        np.testing.assert_allclose(sim.hinge_pos[0], np.clip(walk.hinges[j], *sk.HINGE_LIMITS.T), atol=1e-9)
+        np.testing.assert_allclose(sim.hinge_vel[0], walk.dof_vel[j], atol=1e-9)
+        np.testing.assert_allclose(sim._qpos[0, :2], walk.root_pos[j, :2], atol=1e-9)  # lifted, not moved
+        np.testing.assert_allclose(sim._qvel[0, :3], walk.body_vel[j, 0], atol=1e-9)
+        np.testing.assert_allclose(sim._qvel[0, 3:6], quat_rotate_inv(walk.root_quat[j], walk.body_angvel[j, 0]),
+                                   atol=1e-9)
+
+    s.start(kin(0))
+    assert_true_state(0)
+    for t in range(60):  # the moving start comes when Kin's window says so, in the true state of its tick
+        s.observe(kin(t))
+        if s.starts:
+            assert_true_state(t)
+            break
+        s.step(s.sim.hinge_pos[0].copy(), kin(t))
+    assert s.starts == 1 and t > 5
+    s.reset_to(kin(s.tick), moving=True)  # a fall reset: the true state of the tick the step ended in
+    assert_true_state(s.tick)
 
 
 def test_fall_timing_columns_and_their_summary(result, tmp_path):

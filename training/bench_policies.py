@@ -17,6 +17,11 @@ The humanoid starts at Kin's first estimate (at rest; a moving person's start is
 velocities 0.3 s later: the runtime's moving start); when it falls (``ShadowSim.fallen``, or earlier the
 runtime's early fall test ``runtime.stages.FallWatch`` when ``ctx.fall_head_drop`` is set) it is reset to
 the current Kin pose, as the runtime does, and the reset is counted.  Output: the simulated bodies (T, 24, 3).
+
+A diagnostic no runtime has (``Context.placement`` "truth", ``bench quality --placement truth``): every placement
+-- start, moving start, fall reset, decided on Kin's estimates as always -- puts the avatar in the clip's true
+state at that tick (pose and velocities) instead of Kin's, so the falls that remain are the policy's own
+tracking and not the state it was put in.
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ from physhmr.sim import skeleton as sk
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_TEACHER = REPO_ROOT / "policies" / "teacher"
 DEFAULT_STUDENT = REPO_ROOT / "policies" / "default"
+PLACEMENTS = ("kin", "truth")
+"""Where the physics rows place the avatar: Kin's estimate (the runtime) or the clip's true state (diagnostic)."""
 
 
 def kin_ticks(ctx, stream) -> list:
@@ -73,7 +80,7 @@ class _Sim:
     cannot take up the state it is put in come 10-60 ticks after a placement."""
 
     def __init__(self, reset_velocity: float = 0.0, balance_speed: float = 0.0, start_velocity: float = 0.0,
-                 fall_head_drop: float = 0.0):
+                 fall_head_drop: float = 0.0, truth=None):
         from physhmr.runtime.stages import FallWatch, KinMotion, PendingStart
         from physhmr.sim.shadow import ShadowSim
 
@@ -91,6 +98,8 @@ class _Sim:
         self.tick = 0  # control ticks stepped
         self.placed = 0  # tick of the last placement
         self.fall_ticks: list[tuple[int, int]] = []
+        self.truth = truth
+        """A ``MotionClip`` (the diagnostic): every placement puts the avatar in its true state of the tick."""
 
     def _see(self, k) -> None:
         from physhmr.runtime.stages import Pose
@@ -98,6 +107,20 @@ class _Sim:
         if not self._hist or k.timestamp != self._hist[-1].timestamp:
             self._hist = (self._hist + [k])[-2:]
             self._motion.push(k.timestamp, Pose(k.root_pos, k.root_quat, k.hinges))
+
+    def _place(self, k, plan: dict) -> None:
+        """Put the avatar at Kin's estimate ``k`` with ``ShadowSim.place``'s keywords ``plan``, or, with
+        ``truth``, in the clip's true state of this tick (frame ``tick``: the state a step ends in is the
+        next frame's), with its velocities and not tipped."""
+        if self.truth is None:
+            self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
+        else:
+            c = self.truth
+            j = min(self.tick, len(c.hinges) - 1)
+            self.sim.place(c.root_pos[j], c.root_quat[j], c.hinges[j], root_linvel=c.body_vel[j, 0],
+                           root_angvel=c.body_angvel[j, 0], hinge_vel=c.dof_vel[j])
+        self._watch.clear()
+        self.placed = self.tick
 
     def reset_to(self, k, moving: bool = False) -> None:
         from physhmr.runtime.stages import reset_plan
@@ -108,10 +131,8 @@ class _Sim:
             a, b = self._hist
             last_two = (a, b, b.timestamp - a.timestamp)
         plan = reset_plan(moving, self._motion.speed(), last_two, self.balance_speed, self.reset_velocity)
-        self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
+        self._place(k, plan)
         self._start.cancel()
-        self._watch.clear()
-        self.placed = self.tick
 
     def start(self, k) -> None:
         """The clip's first start (the runtime's acquisition far from the avatar)."""
@@ -123,10 +144,8 @@ class _Sim:
         self._see(k)
         plan = self._start.due(self._motion, self.balance_speed, self.start_velocity)
         if plan is not None:
-            self.sim.place(k.root_pos, k.root_quat, k.hinges, **plan)
-            self._watch.clear()
+            self._place(k, plan)
             self.starts += 1
-            self.placed = self.tick
 
     def step(self, targets, k) -> np.ndarray:
         from physhmr.runtime.stages import Pose
@@ -144,9 +163,16 @@ class _Sim:
         return self.sim.body_pos[0].copy()
 
 
-def _sim_for(ctx) -> _Sim:
+def _sim_for(ctx, truth=None) -> _Sim:
+    """The harness's simulation for one run; ``truth``: the run's clip, used when ``ctx.placement`` is "truth"."""
+    placement = getattr(ctx, "placement", "kin")
+    if placement not in PLACEMENTS:
+        raise ValueError(f"placement {placement!r}: expected one of {PLACEMENTS}")
+    if placement == "truth" and truth is None:
+        raise ValueError("placement 'truth' needs the run's clip (run(stream, truth=clip))")
     return _Sim(getattr(ctx, "reset_velocity", 0.0), getattr(ctx, "reset_balance_speed", 0.0),
-                getattr(ctx, "start_velocity", 0.0), getattr(ctx, "fall_head_drop", 0.0))
+                getattr(ctx, "start_velocity", 0.0), getattr(ctx, "fall_head_drop", 0.0),
+                truth if placement == "truth" else None)
 
 
 def track_method(ctx, teacher: str | Path | None = None) -> Callable:
@@ -157,9 +183,9 @@ def track_method(ctx, teacher: str | Path | None = None) -> Callable:
     ref_state = ReferenceState()
     dt = 1.0 / ctx.fps
 
-    def run(stream) -> np.ndarray:
+    def run(stream, truth=None) -> np.ndarray:
         ks = kin_ticks(ctx, stream)
-        s = _sim_for(ctx)
+        s = _sim_for(ctx, truth)
         s.start(ks[0])
         out = np.empty((len(ks), sk.NUM_BODIES, 3))
         prev = Pose(ks[0].root_pos, ks[0].root_quat, ks[0].hinges)
@@ -194,7 +220,7 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
     enc = CausalEncoder(policy.bundle.path("encoder"))
     state = SimpleNamespace(prev=None)
 
-    def run(stream) -> np.ndarray:
+    def run(stream, truth=None) -> np.ndarray:
         ks = kin_ticks(ctx, stream)
         so = stream_obs(stream, enc, root_estimate=mode == "root3d")
         px, conf, root = so.ray_px, so.ray_conf, so.root_estimate
@@ -207,7 +233,7 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
             else:
                 px, conf, root = other.ray_px, other.ray_conf, other.root_estimate
         feat = np.zeros_like(so.feature) if variant == "nofeat" else so.feature
-        s = _sim_for(ctx)
+        s = _sim_for(ctx, truth)
         s.start(ks[0])
         out = np.empty((len(ks), sk.NUM_BODIES, 3))
         for t, k in enumerate(ks):

@@ -62,6 +62,10 @@ class Context:
     """Physics rows: share of Kin's velocities the moving start gives (the runtime's ``start_velocity``; 0: none)."""
     fall_head_drop: float = 0.0
     """Physics rows: the early fall test's margin (m; the runtime's ``fall_head_drop``, ``stages.FallWatch``; 0: off)."""
+    placement: str = "kin"
+    """Physics rows: where a placement puts the avatar -- "kin" (Kin's estimate, as the runtime) or "truth" (the
+    clip's true state of the tick: a diagnostic separating the falls the placed state causes from the policy's
+    own; ``bench_policies.PLACEMENTS``)."""
 
 
 def _tick_output(per_frame: list[np.ndarray | None], received: np.ndarray, delay: int) -> np.ndarray:
@@ -125,6 +129,8 @@ METHODS: dict[str, Callable[[Context], Callable]] = {
     "v2a-shuffle": lambda ctx: _policies().v2a_method(ctx, "shuffle"),  # rays from another clip's stream
 }
 """Method registry (physics rows in ``training/bench_policies.py``)."""
+PHYSICS_METHODS = ("track", "v2a", "v2a-nofeat", "v2a-shuffle")
+"""The rows that simulate the humanoid (``run(stream, truth=clip)``: ``Context.placement``)."""
 
 
 def _policies():
@@ -185,7 +191,7 @@ def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int | Se
         for m, run in runners.items():
             t0 = time.perf_counter()
             before, starts, early = getattr(run, "resets", 0), getattr(run, "starts", 0), getattr(run, "early", 0)
-            pred = run(st)
+            pred = run(st, truth=clip) if m in PHYSICS_METHODS else run(st)
             timing[m] += time.perf_counter() - t0
             falls = getattr(run, "fall_ticks", [])  # physics rows (set per run): (tick, ticks since the last placement)
             rows.append({"clip": name, "method": m, **M.clip_metrics(pred, gt, clip.fps),
@@ -396,8 +402,13 @@ def _run_cli(args) -> int:
     enc = Path(args.encoder) if args.encoder else DEFAULT_ENCODER
     ctx = Context(30.0, enc if (enc / "encoder.onnx").is_file() else None, kin_cfg,
                   Path(args.teacher) if args.teacher else None, Path(args.student) if args.student else None,
-                  args.reset_balance_speed, args.reset_velocity, args.start_velocity, args.fall_head_drop)
+                  args.reset_balance_speed, args.reset_velocity, args.start_velocity, args.fall_head_drop,
+                  args.placement)
     out = Path(args.out)
+    if args.video and args.placement != "kin":
+        raise SystemExit(f"--placement {args.placement}: a real video has no true state to place the avatar in")
+    if args.video and args.exact_keypoints:
+        raise SystemExit("--exact-keypoints: a real video's keypoints are the detector's")
     if args.video and args.video_modes:
         from .bench_policies import video_modes
         video = Path(args.video)
@@ -447,10 +458,18 @@ def _run_cli(args) -> int:
         raise SystemExit(f"--camera-seed {args.camera_seed!r}: expected an integer or a comma list of integers")
     if not seeds or len(set(seeds)) != len(seeds):
         raise SystemExit(f"--camera-seed {args.camera_seed!r}: expected distinct integer seeds")
-    rows, ms = run_synthetic(clips, methods, ctx, seeds)
+    noise = None
+    if args.exact_keypoints:
+        from .synthetic import Noise
+        noise = Noise(enabled=False)
+    rows, ms = run_synthetic(clips, methods, ctx, seeds, noise=noise)
     summary = summarise(rows)
     subset = f" ({','.join(contents)})" if contents else ""
     what = f"camera seed {seeds[0]}" if len(seeds) == 1 else f"camera seeds {','.join(map(str, seeds))} ({len(seeds) * len(clips)} runs)"
+    if args.placement != "kin":
+        what += "; physics rows placed in the clip's TRUE state (a diagnostic, not the runtime)"
+    if args.exact_keypoints:
+        what += "; EXACT keypoints (no detector noise, drops or delay: a diagnostic)"
     md = write_outputs(summary, rows, out, f"Quality benchmark: test split{subset}, {len(clips)} clips of {args.clip_len} frames, "
                        f"{what}", extra={"ms_per_frame": ms})
     print(md.read_text())
@@ -593,6 +612,11 @@ def register(sub) -> None:
     q.add_argument("--fall-head-drop", type=float, default=None,
                    help="physics rows: the early fall test -- reset when the avatar's head is this far (m) below "
                         "Kin's for 2 ticks (default: the runtime's, PipelineConfig.fall_head_drop; 0: off)")
+    q.add_argument("--placement", choices=("kin", "truth"), default="kin",
+                   help="physics rows: place the avatar (start, moving start, fall reset) at Kin's estimate, as the "
+                        "runtime does (default), or in the clip's true state of that tick (a diagnostic)")
+    q.add_argument("--exact-keypoints", action="store_true",
+                   help="synthetic mode: the detector's keypoints exact (no noise model, drops or delay; a diagnostic)")
     q.add_argument("--out", default="runs/bench_quality")
     q.set_defaults(func=_run_cli)
     c = bs.add_parser("compare", help="two bench quality runs paired by clip and camera: mean differences +- SE")
