@@ -255,6 +255,16 @@ def test_rest_starts_are_at_rest_lifted_and_wait_out_their_grace(bank):
     d = np.linalg.norm(env.sim.root_pos[:, :2] - bank.body_pos[g, 0, :2], axis=-1)
     assert 0.05 < d.mean() < 0.5
     cfg.env.rest_noise = cfg.env.rest_root_noise = 0.0
+    cfg.env.rest_tilt, cfg.env.rest_root_noise = 0.08, 0.2  # a whole-body lean about the lowest point (moved by the noise)
+    env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
+    env.reset()
+    g = bank.index(env.clip, env.frame)
+    from physhmr.sim.rotations import quat_angle, quat_conj, quat_mul, quat_to_axis_angle
+    dq = quat_mul(env.sim.root_quat, quat_conj(bank.body_quat[g, 0]))  # the world-frame rotation applied
+    assert 0.02 < np.median(quat_angle(dq)) < 0.2
+    np.testing.assert_allclose(quat_to_axis_angle(dq)[:, 2], 0.0, atol=1e-9)  # about a horizontal axis: a tilt
+    np.testing.assert_allclose(env.sim.hinge_pos, bank.hinges[g], atol=1e-9)  # the pose itself is kept
+    cfg.env.rest_tilt = cfg.env.rest_root_noise = 0.0
     cfg.env.rest_start = 0.0  # RSI: the reference's velocities, no grace
     env = ImitationEnv(bank, cfg.env, cfg.reward, seed=0)
     env.reset()
@@ -453,6 +463,18 @@ def test_evaluate_full_clips_and_report(bank, tmp_path):
     assert [r.frames for r in rest] == [30] and all(r.success for r in rest)  # (45 - 30 frames: under 1 s)
     assert [r.frames for r in evaluate(bank, zero, cfg, progress=False, rest_at=0.5)] == [45, 30]
     assert [r.frames for r in evaluate(bank, zero, cfg, progress=False, rest_at=0.6)] == [42]  # 45 - 18 < 30
+    # tilted starts: the pose at the rest start turned about a horizontal axis by the clip's own draw, every call alike
+    from physhmr.sim.rotations import quat_angle, quat_conj, quat_mul, quat_to_axis_angle
+    from physhmr.training.evaluate import start_tilt
+
+    (_, qt, _), = rollout_clips(bank, zero, cfg, np.array([0]), progress=False, rest_at=1.0, rest_tilt=0.1).values()
+    (_, qt2, _), = rollout_clips(bank, zero, cfg, np.array([0]), progress=False, rest_at=1.0, rest_tilt=0.1).values()
+    np.testing.assert_array_equal(qt, qt2)
+    dq = quat_mul(qt[0, 3:7], quat_conj(qpos[0, 3:7]))
+    want = start_tilt(bank.names[0], 0.1)
+    np.testing.assert_allclose(quat_to_axis_angle(dq), [want[0], want[1], 0.0], atol=1e-9)
+    assert quat_angle(dq) > 0.01 and np.linalg.norm(start_tilt(bank.names[0], 0.2)) > np.linalg.norm(want)
+    np.testing.assert_allclose(qt[0, 7:], qpos[0, 7:], atol=1e-9)  # the hinges untouched
 
 
 def test_slow_rest_starts_are_tipped_over_their_feet(bank):
@@ -481,3 +503,26 @@ def test_slow_rest_starts_are_tipped_over_their_feet(bank):
         offs[gate] = com_offsets(env)
         assert env.at_rest.all() and (env.sim.site_pos[:, :, 2].min(-1) >= RESET_LIFT + SITE_SOLE - 1e-6).all()
     assert offs[0.5].max() < 0.01 < offs[0.0].mean()
+
+
+def test_tilted_about_lowest_keeps_the_support_point_and_tilts_by_the_angle():
+    from physhmr.sim import procedural
+    from physhmr.sim import skeleton as sk
+    from physhmr.sim.motion import Kinematics
+    from physhmr.sim.rotations import quat_angle, quat_conj, quat_mul
+    from physhmr.training.imitation_env import tilted_about_lowest
+
+    walk = procedural.walk(1.0)
+    fk = Kinematics()
+    idx = np.array([0, 10, 20])
+    pos, quat, hinges = walk.root_pos[idx], walk.root_quat[idx], walk.hinges[idx]
+    _, _, sites = fk(pos, quat, hinges)
+    tilt = np.array([[0.1, 0.0], [0.0, -0.05], [0.03, 0.04]])
+    p2, q2 = tilted_about_lowest(pos, quat, sites, tilt)
+    _, _, s2 = fk(p2, q2, hinges)
+    low = np.argmin(sites[:, :, 2], axis=1)
+    np.testing.assert_allclose(s2[np.arange(3), low], sites[np.arange(3), low], atol=1e-9)  # the pivot stays
+    np.testing.assert_allclose(quat_angle(quat_mul(q2, quat_conj(quat))), np.linalg.norm(tilt, axis=1), atol=1e-9)
+    # tilting about x lifts the +y side: the head moves toward -y
+    head = sk.SITE_NAMES.index("nose")
+    assert s2[0, head, 1] < sites[0, head, 1] - 0.05

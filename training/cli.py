@@ -92,8 +92,13 @@ def _eval_teacher(args) -> int:
 
     if args.rest_velocity and args.rest_at is None:
         raise SystemExit("--rest-velocity needs --rest-at")
+    if args.rest_tilt and args.rest_at is None:
+        raise SystemExit("--rest-tilt needs --rest-at")
+    if not 0.0 <= args.rest_tilt <= 30.0:
+        raise SystemExit(f"--rest-tilt {args.rest_tilt}: expected degrees in [0, 30]")
+    tilt = float(np.radians(args.rest_tilt))
     results = evaluate(bank, policy, env_cfg, rest_at=args.rest_at, rest_velocity=args.rest_velocity,
-                       causal_delay=args.causal_delay)
+                       causal_delay=args.causal_delay, rest_tilt=tilt)
     out = Path(args.out)
     if args.render:
         import os
@@ -103,7 +108,8 @@ def _eval_teacher(args) -> int:
             raise SystemExit(f"--render {args.render!r}: not among the evaluated clips")
         c = bank.names.index(args.render)
         (_, qpos, _), = rollout_clips(bank, policy, env_cfg, np.array([c]), progress=False,
-                                      rest_at=args.rest_at, rest_velocity=args.rest_velocity).values()
+                                      rest_at=args.rest_at, rest_velocity=args.rest_velocity,
+                                      rest_tilt=tilt).values()
         clip = clips[c]
         ref_q = np.concatenate([clip.root_pos, clip.root_quat, clip.hinges], axis=1)[-len(qpos):]
         path = render_side_by_side(qpos, ref_q, out / f"{args.render}.mp4")
@@ -111,6 +117,8 @@ def _eval_teacher(args) -> int:
     start = f", from rest {args.rest_at:g} s in" if args.rest_at is not None else ""
     if args.rest_velocity:
         start += f" with {args.rest_velocity:g} of the reference velocities"
+    if args.rest_tilt:
+        start += f", tilted {args.rest_tilt:g} deg (std per axis)"
     summ = write_report(results, out, f"Teacher on the {args.split} split ({len(results)} clips{start})")
     print((out / "table.md").read_text())
     print(json.dumps(summ["all"], indent=2))
@@ -194,6 +202,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="recovery: start each clip this far in, at the reference pose at rest (a runtime reset)")
     v.add_argument("--rest-velocity", type=float, default=0.0, metavar="U",
                    help="with --rest-at: keep this share of the reference velocities (0 = at rest)")
+    v.add_argument("--rest-tilt", type=float, default=0.0, metavar="DEG",
+                   help="with --rest-at: tilt each start as a whole about its lowest point, Gaussian with this std "
+                        "(degrees) per horizontal axis, seeded by the clip's name (Kin's root tilt error)")
     v.add_argument("--causal-delay", type=int, default=None, metavar="D",
                    help="give the policy the causal reference (frame t - D extrapolated one tick, Track's input) "
                         "instead of the true frame t + 1")

@@ -89,6 +89,11 @@ class EnvConfig:
     rest_root_noise: float = 0.0
     """Std (m) of Gaussian horizontal errors on the root position of a rest start (Kin's root is 0.1-0.25
     m off the reference's)."""
+    rest_tilt: float = 0.0
+    """Std (rad) of a Gaussian whole-body tilt of a rest start about each horizontal axis, pivoting on its
+    lowest point (then lifted clear as always).  Kin's root tilt is 5-7 degrees off the person's (median, on
+    the harness's walks, mostly a per-run bias; session 18), and a placement that is right but for such a
+    tilt falls as often as Kin's whole pose does; training's rest starts had no rotation error before."""
     rest_balance_speed: float = 0.0
     """Rest starts whose reference root moves slower than this (m/s, horizontally) are tipped over their
     feet after the noise (``sim.shadow.balanced_root``), as the runtime's fall reset does below its

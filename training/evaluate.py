@@ -8,7 +8,9 @@ humanoid fell (``ShadowSim.fallen`` on any frame), per content and overall.
 that far in, at the reference pose at rest, lifted clear of the floor like a fall reset
 (``ImitationEnv.start_at_rest``), and runs from there to its end (clips with under a second left are
 skipped); ``rest_velocity`` u keeps u times the reference's velocities there (``env.rest_velocity``'s
-curriculum: 1 is reference-state initialisation from that frame, lifted).
+curriculum: 1 is reference-state initialisation from that frame, lifted); ``rest_tilt`` (rad) tilts each
+clip's start as a whole about its lowest point by a Gaussian angle of that std per horizontal axis, drawn
+from the clip's name (``env.rest_tilt``: Kin's root tilt error; the same tilts for every policy evaluated).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ import numpy as np
 from physhmr.sim import metrics
 
 from .config import EnvConfig, RewardConfig
-from .imitation_env import ImitationEnv, reference_velocities
+from .imitation_env import ImitationEnv, reference_velocities, tilted_about_lowest
 from .reference import ReferenceBank
 
 
@@ -53,9 +55,18 @@ def rest_frame(bank: ReferenceBank, clip: int, rest_at: float | None, fps: float
     return int(min(round(rest_at * fps), bank.lengths[clip] - 2))
 
 
+def start_tilt(name: str, std: float) -> np.ndarray:
+    """The tilt (rad about world x, y) of clip ``name``'s evaluated start: Gaussian with ``std``, seeded by the
+    name, so two policies meet the same tilts."""
+    import zlib
+
+    return np.random.default_rng(zlib.crc32(name.encode())).normal(0.0, std, 2)
+
+
 def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray], env_cfg: EnvConfig,
                   clip_ids: np.ndarray | None = None, batch: int = 64, progress: bool = True,
-                  rest_at: float | None = None, rest_velocity: float = 0.0, causal_delay: int | None = None):
+                  rest_at: float | None = None, rest_velocity: float = 0.0, causal_delay: int | None = None,
+                  rest_tilt: float = 0.0):
     """Run each clip from its first frame (or, with ``rest_at``, from that time at rest, or keeping the
     share ``rest_velocity`` of the reference's velocities) to its last, the policy given the true reference
     at t + 1 or, with ``causal_delay`` d, the causal one (``ImitationEnv.causal_poses``: frame t - d
@@ -77,7 +88,11 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
         env.sim.reset(None, bank.body_pos[g, 0], bank.body_quat[g, 0], bank.hinges[g],
                       root_linvel=bank.body_vel[g, 0], root_angvel=bank.body_angvel[g, 0], hinge_vel=bank.dof_vel[g])
         if rest_at is not None:
-            env.start_at_rest(np.arange(len(chunk)), **reference_velocities(bank, g, rest_velocity))
+            pos = quat = None
+            if rest_tilt > 0:
+                tilt = np.array([start_tilt(bank.names[c], rest_tilt) for c in chunk])
+                pos, quat = tilted_about_lowest(env.sim.root_pos, env.sim.root_quat, env.sim.site_pos, tilt)
+            env.start_at_rest(np.arange(len(chunk)), pos, quat, **reference_velocities(bank, g, rest_velocity))
         if causal_delay is not None:
             env.set_causal(np.arange(len(chunk)), causal_delay)
         n_run = bank.lengths[chunk] - first
@@ -104,14 +119,14 @@ def rollout_clips(bank: ReferenceBank, policy: Callable[[np.ndarray], np.ndarray
 
 def evaluate(bank: ReferenceBank, policy, env_cfg: EnvConfig, clip_ids=None, fps: float = 30.0,
              progress: bool = True, rest_at: float | None = None, rest_velocity: float = 0.0,
-             causal_delay: int | None = None) -> list[ClipResult]:
+             causal_delay: int | None = None, rest_tilt: float = 0.0) -> list[ClipResult]:
     if rest_at is not None:  # recovery needs time to show: clips with under a second left after rest_at are skipped
         ids = np.arange(bank.num_clips) if clip_ids is None else np.asarray(clip_ids)
         clip_ids = ids[bank.lengths[ids] - np.array([rest_frame(bank, c, rest_at, fps) for c in ids]) >= fps]
         if not len(clip_ids):
             raise ValueError(f"evaluate: no clip runs a second past rest_at = {rest_at} s")
     sims = rollout_clips(bank, policy, env_cfg, clip_ids, progress=progress, rest_at=rest_at,
-                         rest_velocity=rest_velocity, causal_delay=causal_delay)
+                         rest_velocity=rest_velocity, causal_delay=causal_delay, rest_tilt=rest_tilt)
     results = []
     for c, (pred, _, fell) in sims.items():
         s = bank.starts[c] + rest_frame(bank, c, rest_at)

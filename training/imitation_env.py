@@ -55,6 +55,20 @@ def causal_delay_range(cfg: EnvConfig) -> tuple[int, int]:
     return lo, hi
 
 
+def tilted_about_lowest(root_pos: np.ndarray, root_quat: np.ndarray, site_pos: np.ndarray, tilt_xy: np.ndarray):
+    """Root positions (N, 3) and rotations (N, 4) of poses tilted as a whole by the world-frame rotation
+    vectors (tilt_x, tilt_y, 0) (N, 2; rad) about each pose's lowest keypoint site (``site_pos`` (N, S, 3),
+    the pose's sites before the tilt): a lean that keeps the pose's support where it was."""
+    from physhmr.sim.rotations import axis_angle_to_quat, normalize, quat_mul, quat_rotate
+
+    tilt_xy = np.asarray(tilt_xy, np.float64)
+    rv = np.concatenate([tilt_xy, np.zeros((len(tilt_xy), 1))], axis=1)
+    q = axis_angle_to_quat(rv)
+    low = np.asarray(site_pos)[np.arange(len(rv)), np.argmin(np.asarray(site_pos)[:, :, 2], axis=1)]
+    pos = low + quat_rotate(q, np.asarray(root_pos, np.float64) - low)
+    return pos, normalize(quat_mul(q, np.asarray(root_quat, np.float64)))
+
+
 def reference_velocities(bank: ReferenceBank, g: np.ndarray, share) -> dict[str, np.ndarray]:
     """``share`` (scalar or per row) of the reference's velocities at bank rows ``g``, as the velocity
     keywords of ``VecShadowSim.reset`` / :meth:`ImitationEnv.start_at_rest`."""
@@ -167,8 +181,9 @@ class ImitationEnv:
 
     def _rest_perturbation(self, ids: np.ndarray):
         """Root position, rotation and hinges of rest starts ``ids``: the reference's, with
-        ``env.rest_noise`` (rad, hinges, clipped to their limits) and ``env.rest_root_noise`` (m,
-        horizontal) Gaussian errors, like the pose estimate a runtime reset uses."""
+        ``env.rest_noise`` (rad, hinges, clipped to their limits), ``env.rest_root_noise`` (m,
+        horizontal) and ``env.rest_tilt`` (rad, a whole-body tilt about the lowest point) Gaussian errors,
+        like the pose estimate a runtime reset uses."""
         pos, quat, hinges = self.sim.root_pos[ids], self.sim.root_quat[ids], self.sim.hinge_pos[ids]
         if len(ids) and self.cfg.rest_noise > 0:
             hinges = np.clip(hinges + self.rng.normal(0.0, self.cfg.rest_noise, hinges.shape),
@@ -176,6 +191,9 @@ class ImitationEnv:
         if len(ids) and self.cfg.rest_root_noise > 0:
             pos = pos.copy()
             pos[:, :2] += self.rng.normal(0.0, self.cfg.rest_root_noise, (len(ids), 2))
+        if len(ids) and self.cfg.rest_tilt > 0:  # the sites as the root noise moved them
+            sites = self.sim.site_pos[ids] + (pos - self.sim.root_pos[ids])[:, None]
+            pos, quat = tilted_about_lowest(pos, quat, sites, self.rng.normal(0.0, self.cfg.rest_tilt, (len(ids), 2)))
         return pos, quat, hinges
 
     def start_at_rest(self, ids: np.ndarray, root_pos=None, root_quat=None, hinges=None,
