@@ -174,9 +174,9 @@ def test_truth_placement_puts_the_avatar_in_the_clips_true_state():
         sim = s.sim
         np.testing.assert_allclose(sim.hinge_pos[0], np.clip(walk.hinges[j], *sk.HINGE_LIMITS.T), atol=1e-9)
         np.testing.assert_allclose(sim.hinge_vel[0], walk.dof_vel[j], atol=1e-9)
-        np.testing.assert_allclose(sim._qpos[0, :2], walk.root_pos[j, :2], atol=1e-9)  # lifted, not moved
-        np.testing.assert_allclose(sim._qvel[0, :3], walk.body_vel[j, 0], atol=1e-9)
-        np.testing.assert_allclose(sim._qvel[0, 3:6], quat_rotate_inv(walk.root_quat[j], walk.body_angvel[j, 0]),
+        np.testing.assert_allclose(sim.root_pos[0, :2], walk.root_pos[j, :2], atol=1e-9)  # lifted, not moved
+        np.testing.assert_allclose(sim.qvel[0, :3], walk.body_vel[j, 0], atol=1e-9)
+        np.testing.assert_allclose(sim.qvel[0, 3:6], quat_rotate_inv(walk.root_quat[j], walk.body_angvel[j, 0]),
                                    atol=1e-9)
 
     s.start(kin(0))

@@ -61,10 +61,9 @@ def tilted_about_lowest(root_pos: np.ndarray, root_quat: np.ndarray, site_pos: n
     the pose's sites before the tilt): a lean that keeps the pose's support where it was."""
     from physhmr.sim.rotations import axis_angle_to_quat, normalize, quat_mul, quat_rotate
 
-    tilt_xy = np.asarray(tilt_xy, np.float64)
-    rv = np.concatenate([tilt_xy, np.zeros((len(tilt_xy), 1))], axis=1)
-    q = axis_angle_to_quat(rv)
-    low = np.asarray(site_pos)[np.arange(len(rv)), np.argmin(np.asarray(site_pos)[:, :, 2], axis=1)]
+    tilt_xy, site_pos = np.asarray(tilt_xy, np.float64), np.asarray(site_pos, np.float64)
+    q = axis_angle_to_quat(np.concatenate([tilt_xy, np.zeros((len(tilt_xy), 1))], axis=1))
+    low = site_pos[np.arange(len(tilt_xy)), np.argmin(site_pos[:, :, 2], axis=1)]
     pos = low + quat_rotate(q, np.asarray(root_pos, np.float64) - low)
     return pos, normalize(quat_mul(q, np.asarray(root_quat, np.float64)))
 
