@@ -275,6 +275,16 @@ _FOOT_BODIES = (("L_Ankle", "L_Toe"), ("R_Ankle", "R_Toe"))
 _scratch: dict[int, mujoco.MjData] = {}
 
 
+def rotated_about(pivot, rotation, root_pos, root_quat) -> tuple[np.ndarray, np.ndarray]:
+    """Root position and rotation (w x y z) of a pose turned as a whole by the world-frame quaternion
+    ``rotation`` about the world point ``pivot`` (hinges unchanged); broadcasts over leading axes."""
+    from .rotations import quat_mul, quat_rotate
+
+    pivot = np.asarray(pivot, np.float64)
+    pos = pivot + quat_rotate(rotation, np.asarray(root_pos, np.float64) - pivot)
+    return pos, normalize(quat_mul(rotation, np.asarray(root_quat, np.float64)))
+
+
 def balanced_root(model: mujoco.MjModel, root_pos, root_quat, hinges, max_angle: float = BALANCE_MAX_ANGLE,
                   iterations: int = 2, require_stance: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Root position and rotation of the pose (``hinges`` kept) tipped about its support so that its centre
@@ -285,7 +295,7 @@ def balanced_root(model: mujoco.MjModel, root_pos, root_quat, hinges, max_angle:
     above the support (lying, sitting on the floor) are returned unchanged, and with ``require_stance``
     (the caller does not know whether the person moves) so are poses not standing on both feet within
     :data:`STANCE_WIDTH` (a stride is left to fall into its next step)."""
-    from .rotations import axis_angle_to_quat, quat_mul, quat_rotate
+    from .rotations import axis_angle_to_quat
 
     data = _scratch.get(id(model))
     if data is None:
@@ -317,9 +327,7 @@ def balanced_root(model: mujoco.MjModel, root_pos, root_quat, hinges, max_angle:
         angle = min(float(np.arctan2(off, r[2])), budget)
         budget -= angle
         axis = np.array([r[1], -r[0], 0.0]) / off  # r x z: turns r toward the vertical
-        q = axis_angle_to_quat(axis * angle)
-        pos = pivot + quat_rotate(q, pos - pivot)
-        quat = normalize(quat_mul(q, quat))
+        pos, quat = rotated_about(pivot, axis_angle_to_quat(axis * angle), pos, quat)
     return pos, quat
 
 

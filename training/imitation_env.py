@@ -59,13 +59,13 @@ def tilted_about_lowest(root_pos: np.ndarray, root_quat: np.ndarray, site_pos: n
     """Root positions (N, 3) and rotations (N, 4) of poses tilted as a whole by the world-frame rotation
     vectors (tilt_x, tilt_y, 0) (N, 2; rad) about each pose's lowest keypoint site (``site_pos`` (N, S, 3),
     the pose's sites before the tilt): a lean that keeps the pose's support where it was."""
-    from physhmr.sim.rotations import axis_angle_to_quat, normalize, quat_mul, quat_rotate
+    from physhmr.sim.rotations import axis_angle_to_quat
+    from physhmr.sim.shadow import rotated_about
 
     tilt_xy, site_pos = np.asarray(tilt_xy, np.float64), np.asarray(site_pos, np.float64)
     q = axis_angle_to_quat(np.concatenate([tilt_xy, np.zeros((len(tilt_xy), 1))], axis=1))
     low = site_pos[np.arange(len(tilt_xy)), np.argmin(site_pos[:, :, 2], axis=1)]
-    pos = low + quat_rotate(q, np.asarray(root_pos, np.float64) - low)
-    return pos, normalize(quat_mul(q, np.asarray(root_quat, np.float64)))
+    return rotated_about(low, q, root_pos, root_quat)
 
 
 def reference_velocities(bank: ReferenceBank, g: np.ndarray, share) -> dict[str, np.ndarray]:
