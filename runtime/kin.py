@@ -41,6 +41,7 @@ from physhmr.runtime.pose import OneEuroFilter
 from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk
 from physhmr.sim.rotations import nearest_branch
+from physhmr.sim.rays import project_points
 from physhmr.sim.retarget import fk_numpy
 from physhmr.sim.tomlconfig import merge_into, read_toml
 
@@ -163,6 +164,23 @@ def root_from_rays(offsets: np.ndarray, keypoints_px: np.ndarray, weight: np.nda
     return np.linalg.solve(A, b)
 
 
+IMAGE_ROLL_SITES = np.array([sk.SITE_INDEX[n] for n in (
+    "left_shoulder", "right_shoulder", "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle")])
+"""The sites whose image layout gives the body's in-image rotation (``KinConfig.image_roll``): the trunk and
+legs; the arms move on their own (a wave would turn the body)."""
+
+
+def image_rotation(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> float:
+    """The angle (rad; from +u toward +v) of the rotation about the weighted 2-D centroids that best maps
+    points ``a`` (N, 2) onto ``b`` (N, 2) (weighted least squares; scale free)."""
+    w = np.asarray(w, float)
+    a = a - (w[:, None] * a).sum(0) / w.sum()
+    b = b - (w[:, None] * b).sum(0) / w.sum()
+    c = float((w * (a * b).sum(1)).sum())
+    s = float((w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])).sum())
+    return math.atan2(s, c)
+
+
 class RootKalman:
     """Constant-velocity Kalman filter of a 3-D position with explicit timestamps.
 
@@ -257,6 +275,13 @@ class KinConfig:
     """Per-frame decay of that accumulated root shift back towards the rays' root position."""
     reset_after_s: float = 0.5
     """A gap without a valid frame longer than this restarts the track (filters and IK start)."""
+    image_roll: float = 0.0
+    """Share (0-1) of the in-image rotation between the estimate's projected body sites and the keypoints
+    that is removed each frame by turning the whole estimate about the camera ray through its sites'
+    centroid (0: off).  The encoder's root orientation is not fitted to the image: its error about the
+    optical axis shows there as a rotation of the projected body (session 19)."""
+    image_roll_max_deg: float = 15.0
+    """Largest such turn per frame (degrees); a larger misfit is a detection error, not a lean."""
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "KinConfig":
@@ -283,6 +308,9 @@ class KinConfig:
             raise ValueError(f"{where}: kin.encoder_ik_iterations and kin.encoder_ik_prior must be >= 0")
         if self.ik_iterations < 1 or self.ik_first_iterations < 1 or self.size_window < 1:
             raise ValueError(f"{where}: kin iteration counts and size_window must be >= 1")
+        if not 0.0 <= self.image_roll <= 1.0 or not self.image_roll_max_deg >= 0.0:
+            raise ValueError(f"{where}: kin.image_roll must be in [0, 1] and kin.image_roll_max_deg >= 0, got "
+                             f"{self.image_roll}, {self.image_roll_max_deg}")
         if not 2 <= self.min_sites <= NUM_SITES:
             raise ValueError(f"{where}: kin.min_sites must be in [2, {NUM_SITES}], got {self.min_sites}")
 
@@ -464,6 +492,13 @@ class KinematicEstimator:
                                cfg.floor_weight * float(wr.sum()))
         except ValueError:
             return self._held(timestamp)
+        if cfg.image_roll > 0.0:
+            G = self._image_turn(x, rel_sites, px, w)
+            if G is not None:
+                R, rel_sites = G @ R, rel_sites @ G.T
+                sole = float(rel_sites[FOOT_SITES, 2].min()) - FOOT_SITE_HEIGHT
+                x = root_from_rays(rel_sites[ray], px[ray], wr, self.K, self.T_c2w, sole,
+                                   cfg.floor_weight * float(wr.sum()))
         # smoothing (causal); the orientation/hinge filters restart when the mode changes
         mode = "encoder" if encoder_out is not None else "ik"
         if mode != self._mode:
@@ -487,6 +522,25 @@ class KinematicEstimator:
         self._last = frame
         self._last_valid_t = timestamp
         return frame
+
+    def _image_turn(self, x: np.ndarray, rel_sites: np.ndarray, px: np.ndarray, w: np.ndarray) -> np.ndarray | None:
+        """World rotation (3, 3) about the camera ray through the weighted centroid of the body sites that
+        removes ``image_roll`` of the in-image rotation (about the 2-D centroids) from the projection of
+        ``x + rel_sites`` to the keypoints ``px``; None with fewer than 3 weighted body sites."""
+        idx = IMAGE_ROLL_SITES
+        wt = w[idx]
+        if int((wt > 0).sum()) < 3:
+            return None
+        world = x + rel_sites[idx]
+        theta = image_rotation(project_points(world, self.K, self.T_c2w)[0], px[idx], wt)
+        lim = math.radians(self.cfg.image_roll_max_deg)
+        theta = self.cfg.image_roll * float(np.clip(theta, -lim, lim))
+        c = (wt[:, None] * world).sum(0) / wt.sum()
+        d = c - self.T_c2w[:3, 3]
+        n = float(np.linalg.norm(d))
+        if n < 1e-6 or theta == 0.0:
+            return None
+        return rot.quat_to_mat(rot.axis_angle_to_quat(d / n * theta))
 
     def _set_filters(self, mode: str) -> None:
         c = self.cfg
@@ -541,4 +595,5 @@ def _site_size(sites: np.ndarray, mask: np.ndarray | None = None) -> float:
 
 
 __all__ = ["KinConfig", "KinFrame", "KinematicEstimator", "EncoderPose", "ik_sites", "root_from_rays",
+           "image_rotation",
            "site_positions", "fk_sites", "default_config"]

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from physhmr.runtime import synthetic_view as sv
-from physhmr.runtime.kin import (EncoderPose, KinConfig, KinematicEstimator, fk_sites, ik_sites, root_from_rays)
+from physhmr.runtime.kin import (EncoderPose, KinConfig, KinematicEstimator, fk_sites, ik_sites, image_rotation,
+                                 root_from_rays)
 from physhmr.sim import procedural
 from physhmr.sim import rotations as rot
 from physhmr.sim import skeleton as sk
@@ -126,6 +127,42 @@ def test_kin_encoder_mode_uses_encoder_pose(walk):
     assert 1000 * np.mean(err) < 25.0
 
 
+def test_image_rotation_recovers_a_turn_of_a_moved_scaled_layout():
+    rng = np.random.default_rng(3)
+    a = rng.normal(0, 50, (8, 2))
+    for ang in (-0.3, 0.05, 0.7):
+        c, s = np.cos(ang), np.sin(ang)
+        b = 1.7 * a @ np.array([[c, s], [-s, c]]) + [200.0, -40.0]  # rows: (u, v) turned from +u toward +v
+        assert abs(image_rotation(a, b, np.ones(8)) - ang) < 1e-9
+        w = np.r_[np.ones(6), 0.0, 0.0]
+        b[6:] += 500.0  # points without weight do not count
+        assert abs(image_rotation(a, b, w) - ang) < 1e-9
+
+
+def test_kin_image_roll_removes_an_encoder_tilt_seen_in_the_image(walk):
+    """An encoder root orientation off by 6 degrees about the camera's optical axis (a sideways lean as the
+    camera sees it): with kin.image_roll = 1 the estimate's root is turned back to within a degree."""
+    cam = _camera(walk, tilt=0.0)
+    R_w2c = cam.T_hat_c2w[:3, :3].T
+    off = rot.quat_to_mat(rot.axis_angle_to_quat(np.array([0.0, 0.0, np.radians(6.0)])))  # about camera z
+
+    def root_errors(roll):
+        kin = KinematicEstimator(cam, KinConfig(**RAW, image_roll=roll))
+        errs = []
+        for t, p in enumerate(_poses(walk, cam)):
+            root_cam = off @ R_w2c @ rot.quat_to_mat(walk.root_quat[t])
+            enc = EncoderPose(root_rot_cam=rot.quat_to_6d(rot.mat_to_quat(root_cam)),
+                              local_rot=rot.quat_to_6d(walk.local_quat[t]))
+            f = kin.update(p, t / 30.0, encoder_out=enc)
+            e = rot.quat_to_axis_angle(rot.quat_mul(f.root_quat, rot.quat_conj(walk.root_quat[t])))
+            errs.append(np.degrees(np.linalg.norm(e)))
+        return np.array(errs)
+
+    assert np.median(root_errors(0.0)) > 5.0
+    assert np.median(root_errors(1.0)) < 1.0
+    assert 2.0 < np.median(root_errors(0.5)) < 4.0
+
+
 def test_kin_config_errors(tmp_path):
     p = tmp_path / "kin.toml"
     p.write_text("[kin]\nfloor_weigth = 1.0\n")
@@ -133,6 +170,9 @@ def test_kin_config_errors(tmp_path):
         KinConfig.from_toml(p)
     p.write_text("[kin]\nsmooth_beta = -1\n")
     with pytest.raises(ValueError, match="smooth_beta"):
+        KinConfig.from_toml(p)
+    p.write_text("[kin]\nimage_roll = 1.5\n")
+    with pytest.raises(ValueError, match="image_roll"):
         KinConfig.from_toml(p)
     p.write_text("[kinn]\n")
     with pytest.raises(ValueError, match=r"missing \[kin\]"):
