@@ -112,8 +112,9 @@ STUDENT_README = """# policies/default — the visual-to-action student (V2A)
 - `manifest.json`: the contract (spec versions, joint order, action mapping, file hashes) plus the
   training config, reward weights, steps, the teacher it was distilled from and metrics.
 - `checkpoint.pt`: a slim resumable checkpoint (weights, normalisers, discriminator, counters, RNG; no
-  optimiser state): `physhmr train student --config configs/student.toml --resume` continues from it.
-  `train_log.csv`: the run's log.
+  optimiser state): `physhmr train student --config CONFIG --resume`, with a config whose
+  `run.seed_checkpoint` is this file (for `policies/default`: `configs/student_tilt2.toml`), continues from
+  it.  `train_log.csv`: the run's log.
 
 **Licence of the weights:** trained on the Bandai-Namco-Research-Motiondataset (CC BY-NC 4.0,
 Kobayashi et al. 2023), by distillation from a teacher trained on it: the weights inherit its
