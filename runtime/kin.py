@@ -526,13 +526,21 @@ class KinematicEstimator:
     def _image_turn(self, x: np.ndarray, rel_sites: np.ndarray, px: np.ndarray, w: np.ndarray) -> np.ndarray | None:
         """World rotation (3, 3) about the camera ray through the weighted centroid of the body sites that
         removes ``image_roll`` of the in-image rotation (about the 2-D centroids) from the projection of
-        ``x + rel_sites`` to the keypoints ``px``; None with fewer than 3 weighted body sites."""
+        ``x + rel_sites`` to the keypoints ``px``; None with fewer than 3 weighted body sites in front of the
+        camera."""
         idx = IMAGE_ROLL_SITES
         wt = w[idx]
         if int((wt > 0).sum()) < 3:
             return None
         world = x + rel_sites[idx]
-        theta = image_rotation(project_points(world, self.K, self.T_c2w)[0], px[idx], wt)
+        uv, depth = project_points(world, self.K, self.T_c2w)
+        front = (depth > 0.05) & np.all(np.isfinite(uv), axis=1)  # a site at or behind the camera has no image position
+        wt, uv = np.where(front, wt, 0.0), np.where(front[:, None], uv, 0.0)
+        if int((wt > 0).sum()) < 3:
+            return None
+        theta = image_rotation(uv, px[idx], wt)
+        if not math.isfinite(theta):
+            return None
         lim = math.radians(self.cfg.image_roll_max_deg)
         theta = self.cfg.image_roll * float(np.clip(theta, -lim, lim))
         c = (wt[:, None] * world).sum(0) / wt.sum()

@@ -163,6 +163,20 @@ def test_kin_image_roll_removes_an_encoder_tilt_seen_in_the_image(walk):
     assert 2.0 < np.median(root_errors(0.5)) < 4.0
 
 
+def test_kin_image_roll_skips_sites_behind_the_camera(walk):
+    """Body sites at or behind the camera (a person walking past it) give no in-image rotation: no NaN reaches
+    the estimate; with fewer than 3 sites in front the frame is left unturned."""
+    cam = _camera(walk)
+    kin = KinematicEstimator(cam, KinConfig(**RAW, image_roll=1.0))
+    p = _poses(walk, cam)[0]
+    f = kin.update(p, 0.0)
+    rel = f.site_pos - f.root_pos
+    behind = cam.T_hat_c2w[:3, 3] - 0.5 * cam.T_hat_c2w[:3, 2]  # half a metre behind the camera's centre
+    assert kin._image_turn(behind, rel, p.landmarks_px[sk.SITE_BLAZEPOSE], np.ones(19)) is None
+    G = kin._image_turn(f.root_pos, rel, p.landmarks_px[sk.SITE_BLAZEPOSE], np.ones(19))
+    assert G is None or (np.all(np.isfinite(G)) and abs(np.linalg.det(G) - 1.0) < 1e-9)
+
+
 def test_kin_config_errors(tmp_path):
     p = tmp_path / "kin.toml"
     p.write_text("[kin]\nfloor_weigth = 1.0\n")
