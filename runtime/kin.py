@@ -483,22 +483,15 @@ class KinematicEstimator:
         pos, Rb, _, sp = fk_sites(np.zeros((1, 3)), R[None], q[None])
         rel_sites = sp[0]
 
-        # root position from the rays of the 12 ray sites (+ floor)
-        ray = sk.RAY_SITE_INDEX
-        sole = float(rel_sites[FOOT_SITES, 2].min()) - FOOT_SITE_HEIGHT
-        wr = w[ray]
         try:
-            x = root_from_rays(rel_sites[ray], px[ray], wr, self.K, self.T_c2w, sole,
-                               cfg.floor_weight * float(wr.sum()))
+            x = self._root_from_rays(rel_sites, px, w)
         except ValueError:
             return self._held(timestamp)
         if cfg.image_roll > 0.0:
             G = self._image_turn(x, rel_sites, px, w)
             if G is not None:
                 R, rel_sites = G @ R, rel_sites @ G.T
-                sole = float(rel_sites[FOOT_SITES, 2].min()) - FOOT_SITE_HEIGHT
-                x = root_from_rays(rel_sites[ray], px[ray], wr, self.K, self.T_c2w, sole,
-                                   cfg.floor_weight * float(wr.sum()))
+                x = self._root_from_rays(rel_sites, px, w)
         # smoothing (causal); the orientation/hinge filters restart when the mode changes
         mode = "encoder" if encoder_out is not None else "ik"
         if mode != self._mode:
@@ -523,19 +516,25 @@ class KinematicEstimator:
         self._last_valid_t = timestamp
         return frame
 
+    def _root_from_rays(self, rel_sites: np.ndarray, px: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The root position from the rays of the 12 ray sites (+ the lowest sole on the floor) for the
+        pose's sites relative to the root (``root_from_rays``; ValueError with too few usable keypoints)."""
+        ray = sk.RAY_SITE_INDEX
+        sole = float(rel_sites[FOOT_SITES, 2].min()) - FOOT_SITE_HEIGHT
+        wr = w[ray]
+        return root_from_rays(rel_sites[ray], px[ray], wr, self.K, self.T_c2w, sole,
+                              self.cfg.floor_weight * float(wr.sum()))
+
     def _image_turn(self, x: np.ndarray, rel_sites: np.ndarray, px: np.ndarray, w: np.ndarray) -> np.ndarray | None:
         """World rotation (3, 3) about the camera ray through the weighted centroid of the body sites that
         removes ``image_roll`` of the in-image rotation (about the 2-D centroids) from the projection of
         ``x + rel_sites`` to the keypoints ``px``; None with fewer than 3 weighted body sites in front of the
         camera."""
         idx = IMAGE_ROLL_SITES
-        wt = w[idx]
-        if int((wt > 0).sum()) < 3:
-            return None
         world = x + rel_sites[idx]
         uv, depth = project_points(world, self.K, self.T_c2w)
         front = (depth > 0.05) & np.all(np.isfinite(uv), axis=1)  # a site at or behind the camera has no image position
-        wt, uv = np.where(front, wt, 0.0), np.where(front[:, None], uv, 0.0)
+        wt, uv = np.where(front, w[idx], 0.0), np.where(front[:, None], uv, 0.0)
         if int((wt > 0).sum()) < 3:
             return None
         theta = image_rotation(uv, px[idx], wt)
@@ -548,7 +547,7 @@ class KinematicEstimator:
         n = float(np.linalg.norm(d))
         if n < 1e-6 or theta == 0.0:
             return None
-        return rot.quat_to_mat(rot.axis_angle_to_quat(d / n * theta))
+        return _exp_so3(d / n * theta)
 
     def _set_filters(self, mode: str) -> None:
         c = self.cfg
