@@ -401,6 +401,17 @@ class MotionLibrary:
         return cls(clips)
 
 
+def library_meta(path: str | Path) -> list[tuple[str, dict]]:
+    """(name, meta) of every clip of a saved motion library, from its header alone (no arrays read)."""
+    path = Path(path)
+    z = _open_npz(path)
+    header = _header(path, z, "physhmr.motion_library")
+    names, metas = header["names"], header["meta"]
+    if len(names) != len(metas):
+        raise MotionError(f"{path}: {len(names)} names but {len(metas)} meta entries")
+    return [(n, dict(m)) for n, m in zip(names, metas)]
+
+
 def read_split_file(path: str | Path) -> list[str]:
     path = Path(path)
     try:

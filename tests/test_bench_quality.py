@@ -258,3 +258,47 @@ def test_compare_refuses_runs_of_different_clips_and_bad_files(tmp_path):
     (tmp_path / "bad.csv").write_text("clip,method,mpjpe\nwalk_a,v2a,lots\n")
     with pytest.raises(ValueError, match=r"bad.csv: row 2, column 'mpjpe': 'lots' is not a number"):
         B.read_per_clip(tmp_path / "bad.csv")
+
+
+def test_styles_split_runs_into_trained_and_unseen_styles(tmp_path, capsys):
+    """`bench styles`: a style no train clip has is "unseen"; ratios and changes against the kin / track rows
+    on the same runs; a clip the library lacks or a method given twice is refused by name."""
+    from dataclasses import replace
+
+    from physhmr.sim.motion import MotionLibrary, library_meta
+    from physhmr.sim.procedural import random_motion
+
+    names = ["d_walk_calm_001", "d_walk_calm_002", "d_walk_odd_001"]  # "odd" only in the test split
+    clips = [replace(random_motion(seed=i, duration=0.5, name=n), meta={"style": n.split("_")[2]})
+             for i, n in enumerate(names)]
+    lib = MotionLibrary(clips).save(tmp_path / "lib.npz")
+    assert [m["style"] for _, m in library_meta(lib)] == ["calm", "calm", "odd"]
+    (tmp_path / "split.txt").write_text("d_walk_calm_002\nd_walk_odd_001\n")
+    styles, train = B.clip_styles(lib, tmp_path / "split.txt")
+    assert train == {"calm"} and styles["d_walk_odd_001"] == "odd"
+    runs = [f"{n}@0#{s}" for n in names[1:] for s in (1, 2)]
+    # kin 100 mm everywhere; v2a 90 on the calm runs, 200 on the odd ones, which also fall once each
+    _per_clip(tmp_path / "kin.csv", "kin", [(c, 100.0, 0) for c in runs])
+    _per_clip(tmp_path / "v2a.csv", "v2a", [(c, 90.0 if "calm" in c else 200.0, int("odd" in c)) for c in runs])
+    rows = B.read_per_clip(tmp_path / "kin.csv") + B.read_per_clip(tmp_path / "v2a.csv")
+    sr = {(r["group"], r["method"]): r for r in B.style_rows(rows, styles, train)}
+    seen, unseen = sr[("styles trained on", "v2a")], sr[("unseen styles", "v2a")]
+    assert seen["runs"] == 2 and seen["resets"] == 0 and seen["mpjpe_vs_kin"] == pytest.approx(0.9)
+    assert unseen["resets"] == 2 and unseen["fell_pct"] == 100.0 and unseen["sr_pa100"] == 0.0
+    assert unseen["mpjpe_vs_kin"] == pytest.approx(2.0) and unseen["fs_vs_kin_pct"] == pytest.approx(0.0)
+    assert sr[("style odd", "v2a")]["mpjpe"] == 200.0 and "mpjpe_vs_kin" not in sr[("style odd", "kin")]
+    assert "fs_vs_track_pct" not in seen  # no track row given
+    with pytest.raises(ValueError, match="appears twice"):
+        B.style_rows(rows + B.read_per_clip(tmp_path / "v2a.csv"), styles, train)
+    _per_clip(tmp_path / "other.csv", "v2a", [("d_run_calm_009@0", 80.0, 0)])
+    with pytest.raises(ValueError, match="1 clip.*not in the motion library.*d_run_calm_009.*--library"):
+        B.style_rows(B.read_per_clip(tmp_path / "other.csv"), styles, train)
+    from physhmr.runtime.cli import build_parser
+
+    a = build_parser().parse_args(["bench", "styles", str(tmp_path / "kin.csv"), str(tmp_path / "v2a.csv"),
+                                   "--library", str(lib), "--split-file", str(tmp_path / "split.txt"),
+                                   "--out", str(tmp_path / "styles.md")])
+    assert a.func(a) == 0
+    out = capsys.readouterr().out
+    assert "unseen in training: odd" in out and "| unseen styles | v2a | 2 | 2 | 100.0 | 0.0 | 200.0 | 2.00 |" in out
+    assert (tmp_path / "styles.csv").read_text().startswith("group,method,runs")

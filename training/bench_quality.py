@@ -578,6 +578,129 @@ def _compare_cli(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------------------------------------
+# Rows by motion style (``physhmr bench styles``)
+
+STYLE_METRICS = ("mpjpe", "fs", "hv")
+
+
+def clip_styles(library: Path, split_file: Path) -> tuple[dict[str, str], set[str]]:
+    """(clip stem -> its style, the styles the train split holds) from a motion library's header and the
+    test split file: a style no train clip has (Bandai-Namco's "giant" and "musical") is unseen in training,
+    so its test clips measure generalisation, the others held-out takes of styles trained on."""
+    from physhmr.sim.motion import in_split, library_meta, read_split_file
+
+    test = read_split_file(split_file)
+    styles, train = {}, set()
+    for name, meta in library_meta(library):
+        style = str(meta.get("style", "") or "?")
+        styles[Path(name).stem] = style
+        if not in_split(name, meta.get("source", ""), test):
+            train.add(style)
+    return styles, train
+
+
+def _run_stem(run_name: str) -> str:
+    """``dataset-1_walk_giant_001@100#90210`` -> ``dataset-1_walk_giant_001`` (a per_clip.csv run's clip)."""
+    return run_name.split("#", 1)[0].split("@", 1)[0]
+
+
+def style_rows(rows: list[dict], styles: dict[str, str], train_styles: set[str]) -> list[dict]:
+    """Per method, the runs of the styles trained on, of the unseen ones, and of each style: runs, fall
+    resets, runs with a fall (%), SR (%), MPJPE / FS / HV means over all runs and, where a ``kin`` (and
+    ``track``) row covers the same runs, the ratio of MPJPE to Kin's and the change of FS / HV against
+    Kin's and Track's (%) -- the targets' terms, per group.  ``rows``: per_clip rows, possibly of several
+    runs (a clip x method seen twice is an error: two runs of the same method cannot be pooled)."""
+    by: dict[tuple[str, str], dict] = {}
+    for r in rows:
+        if r["method"] == "gt":
+            continue
+        key = (r["clip"], r["method"])
+        if key in by:
+            raise ValueError(f"run {r['clip']!r} of method {r['method']!r} appears twice: give each method's run once")
+        by[key] = r
+    missing = sorted({_run_stem(c) for c, _ in by if _run_stem(c) not in styles})
+    if missing:
+        raise ValueError(f"{len(missing)} clip(s) not in the motion library, e.g. {missing[:2]}: "
+                         "pass the --library the runs were made from")
+    methods = list(dict.fromkeys(m for _, m in by))
+    groups: list[tuple[str, Callable[[str], bool]]] = [
+        ("styles trained on", lambda st: st in train_styles),
+        ("unseen styles", lambda st: st not in train_styles)]
+    groups += [(f"style {st}", (lambda st0: lambda st: st == st0)(st))
+               for st in sorted({styles[_run_stem(c)] for c, _ in by})]
+    out = []
+    for label, keep in groups:
+        for m in methods:
+            runs = [c for c, mm in by if mm == m and keep(styles[_run_stem(c)])]
+            if not runs:
+                continue
+            mine = [by[(c, m)] for c in runs]
+            row = {"group": label, "method": m, "runs": len(runs),
+                   "resets": int(sum(float(r.get("resets", 0)) for r in mine)),
+                   "fell_pct": 100 * float(np.mean([float(r.get("resets", 0)) > 0 for r in mine])),
+                   "sr_pa100": 100 * float(np.mean([bool(r["success_pa100"]) for r in mine]))}
+            for k in STYLE_METRICS:
+                row[k] = float(np.nanmean([float(r[k]) for r in mine]))
+            for ref in ("kin", "track"):
+                if ref == m or not all((c, ref) in by for c in runs):
+                    continue
+                base = {k: float(np.nanmean([float(by[(c, ref)][k]) for c in runs])) for k in STYLE_METRICS}
+                if ref == "kin":
+                    row["mpjpe_vs_kin"] = row["mpjpe"] / base["mpjpe"]
+                for k in ("fs", "hv"):
+                    row[f"{k}_vs_{ref}_pct"] = 100 * (row[k] / base[k] - 1)
+            out.append(row)
+    return out
+
+
+def style_table(srows: list[dict], title: str) -> str:
+    """Markdown of ``style_rows``."""
+    def cell(r, k, fmt):
+        return fmt.format(r[k]) if k in r and np.isfinite(r[k]) else "–"
+
+    lines = [f"# {title}", "", "Means over all runs of each group; MPJPE against Kin's and FS / HV against Kin's "
+             "and Track's on the same runs (– where that row is not given).", "",
+             "| group | method | runs | resets | runs with a fall (%) | SR (%) | MPJPE (mm) | × Kin's | FS (mm/frame) "
+             "| vs Kin | vs Track | HV (mm²) | vs Kin | vs Track |", "|---|---|" + "---:|" * 12]
+    for r in srows:
+        lines.append(f"| {r['group']} | {r['method']} | {r['runs']} | {r['resets']} | {r['fell_pct']:.1f} | "
+                     f"{r['sr_pa100']:.1f} | {r['mpjpe']:.1f} | {cell(r, 'mpjpe_vs_kin', '{:.2f}')} | {r['fs']:.1f} | "
+                     f"{cell(r, 'fs_vs_kin_pct', '{:+.0f} %')} | {cell(r, 'fs_vs_track_pct', '{:+.0f} %')} | "
+                     f"{r['hv']:.1f} | {cell(r, 'hv_vs_kin_pct', '{:+.0f} %')} | {cell(r, 'hv_vs_track_pct', '{:+.0f} %')} |")
+    return "\n".join(lines) + "\n"
+
+
+def _styles_cli(args) -> int:
+    lib = Path(args.library)
+    if not lib.is_absolute() and not lib.is_file():
+        lib = REPO_ROOT / lib
+    split = Path(args.split_file) if args.split_file else _shared() / "mocap/bandai-namco/test_split.txt"
+    for p, what in ((lib, "motion library"), (split, "test split file")):
+        if not p.is_file():
+            raise SystemExit(f"{what} not found: {p}")
+    styles, train = clip_styles(lib, split)
+    rows = [r for run in args.runs for r in read_per_clip(Path(run))]
+    try:
+        srows = style_rows(rows, styles, train)
+    except ValueError as exc:
+        raise SystemExit(str(exc)) from None
+    unseen = sorted({r["group"][6:] for r in srows if r["group"].startswith("style ")} - train)
+    text = style_table(srows, f"By style: {', '.join(map(str, args.runs))} (unseen in training: "
+                              f"{', '.join(unseen) or 'none'})")
+    print(text, end="")
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
+        with open(out.with_suffix(".csv"), "w", newline="") as f:
+            keys = list(dict.fromkeys(k for r in srows for k in r))
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(srows)
+    return 0
+
+
 def register(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks")
     bs = b.add_subparsers(dest="bench_what", required=True, metavar="WHAT")
@@ -626,6 +749,13 @@ def register(sub) -> None:
     c.add_argument("--method-b", default=None, help="method row of B (default: --method-a)")
     c.add_argument("--out", default=None, help="also write the table here (.md) and the numbers beside it (.json)")
     c.set_defaults(func=_compare_cli)
+    y = bs.add_parser("styles", help="bench quality runs by motion style: the styles trained on, the unseen ones, each")
+    y.add_argument("runs", nargs="+", help="run folders (or per_clip.csv files), e.g. a kin, a track and a v2a run "
+                   "of the same clips and camera seeds (each method once)")
+    y.add_argument("--library", default="data/bandai_lib.npz", help="the motion library the runs were made from")
+    y.add_argument("--split-file", default=None, help="default: $PHYSHMR_SHARED/mocap/bandai-namco/test_split.txt")
+    y.add_argument("--out", default=None, help="also write the table here (.md) and its rows beside it (.csv)")
+    y.set_defaults(func=_styles_cli)
 
 
 def main(argv=None) -> int:
