@@ -401,6 +401,41 @@ class MotionLibrary:
         return cls(clips)
 
 
+ARM_JOINTS = ("Thorax", "Shoulder", "Elbow", "Wrist", "Hand")
+ARM_HINGES = tuple(i for i, n in enumerate(sk.HINGE_NAMES) if n.split("_")[1] in ARM_JOINTS)
+"""The hinges of both arms (collar to hand), which :func:`graft_arms` takes from its donor."""
+
+
+def ping_pong(index: np.ndarray, n: int) -> np.ndarray:
+    """Frame indices of a clip of ``n`` frames played forward, then backward, then forward ... (a donor
+    shorter than the base continues without a jump)."""
+    index = np.asarray(index, np.int64)
+    if n < 2:
+        return np.zeros_like(index)
+    period = 2 * (n - 1)
+    k = np.mod(index, period)
+    return np.where(k < n, k, period - k)
+
+
+def graft_arms(base: MotionClip, donor: MotionClip, start: int = 0, name: str | None = None) -> MotionClip:
+    """``base`` (its root and every hinge but the arms') with the arms of ``donor`` from its frame ``start``
+    on (played back and forth where the donor is shorter): a walk with a gesture's arms, the combination
+    the Bandai-Namco train split lacks and its test-only "musical" style is made of (arms raised while
+    walking).  The arms keep the donor's pose relative to the chest; FK recomputes every body."""
+    if abs(base.fps - donor.fps) > 1e-6:
+        raise MotionError(f"graft_arms: base {base.name!r} at {base.fps} fps, donor {donor.name!r} at {donor.fps} fps "
+                          "(resample one first)")
+    if not 0 <= int(start) < donor.num_frames:
+        raise MotionError(f"graft_arms: start {start} outside donor {donor.name!r} ({donor.num_frames} frames)")
+    idx = ping_pong(int(start) + np.arange(base.num_frames), donor.num_frames)
+    hinges = base.hinges.copy()
+    arms = list(ARM_HINGES)
+    hinges[:, arms] = donor.hinges[idx][:, arms]
+    meta = {**base.meta, "graft_arms": donor.name, "graft_start": str(int(start))}
+    return MotionClip.from_hinges(name or f"{base.name}+arms-{donor.name}-{int(start)}", base.fps, base.root_pos,
+                                  base.root_quat, hinges, meta)
+
+
 def library_meta(path: str | Path) -> list[tuple[str, dict]]:
     """(name, meta) of every clip of a saved motion library, from its header alone (no arrays read)."""
     path = Path(path)

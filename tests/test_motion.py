@@ -239,3 +239,31 @@ def test_cli_render_writes_an_mp4(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert cv2.imread(str(sheet)).shape == (100, 240, 3)
+
+
+def test_graft_arms_takes_the_donors_arms_and_keeps_the_rest():
+    from physhmr.sim.motion import ARM_HINGES, graft_arms, ping_pong
+    from physhmr.sim.procedural import walk, wave
+
+    assert list(ping_pong(np.arange(9), 4)) == [0, 1, 2, 3, 2, 1, 0, 1, 2]  # back and forth, no jump
+    base, donor = walk(duration=2.0), wave(duration=1.0)  # the donor is shorter than the base
+    g = graft_arms(base, donor, start=5)
+    arms = list(ARM_HINGES)
+    names = [sk.HINGE_NAMES[i] for i in arms]
+    assert len(arms) == 30 and all(n.startswith(("L_", "R_")) for n in names) and "L_Hip_x" not in names
+    legs = [i for i in range(sk.NUM_HINGES) if i not in ARM_HINGES]
+    np.testing.assert_array_equal(g.hinges[:, legs], base.hinges[:, legs])
+    np.testing.assert_array_equal(g.root_pos, base.root_pos)
+    idx = ping_pong(5 + np.arange(base.num_frames), donor.num_frames)
+    np.testing.assert_array_equal(g.hinges[:, arms], donor.hinges[idx][:, arms])
+    assert np.abs(np.diff(g.hinges[:, arms], axis=0)).max() <= np.abs(np.diff(donor.hinges[:, arms], axis=0)).max() + 1e-12
+    # FK recomputed: the wrists follow the donor's pose, the feet stay the base's
+    wr = sk.BODY_NAMES.index("R_Wrist")
+    ft = [sk.BODY_NAMES.index(n) for n in ("L_Ankle", "R_Ankle")]
+    np.testing.assert_allclose(g.body_pos[:, ft], base.body_pos[:, ft], atol=1e-9)
+    assert np.abs(g.body_pos[:, wr] - base.body_pos[:, wr]).max() > 0.05
+    assert g.meta["graft_arms"] == donor.name and g.name == f"{base.name}+arms-{donor.name}-5"
+    with pytest.raises(MotionError, match="start 99 outside donor"):
+        graft_arms(base, donor, start=99)
+    with pytest.raises(MotionError, match="fps.*resample one first"):
+        graft_arms(base, donor.resample(60.0))

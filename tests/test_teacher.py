@@ -420,6 +420,20 @@ def test_training_clips_exclude_test_split(tmp_path):
     names = {c.name for c in train}
     assert names == {"dataset-1_walk_active_001"}
     assert not names & set(test)
+    # run.graft_arms: train walks with a train gesture's arms, never a test clip's, the same on every load
+    clips.append(motion.MotionClip.from_hinges("dataset-2_wave-left-hand_elderly_001", 30.0, c.root_pos, c.root_quat,
+                                               c.hinges + 0.1, meta={"content": "wave-left-hand"}))
+    motion.MotionLibrary(clips).save(tmp_path / "lib.npz")
+    cfg = load_config(overrides={"run": {"library": str(tmp_path / "lib.npz"), "split_file": str(split),
+                                         "clip_filter": ["walk"], "graft_arms": 3}})
+    train, _ = load_training_clips(cfg)
+    grafts = [g for g in train if "+arms-" in g.name]
+    assert [c.name for c in train][0] == "dataset-1_walk_active_001" and 1 <= len(grafts) <= 3
+    assert all(g.name.startswith("dataset-1_walk_active_001+arms-dataset-2_wave-left-hand_elderly_001-") for g in grafts)
+    assert [g.name for g in load_training_clips(cfg)[0] if "+arms-" in g.name] == [g.name for g in grafts]
+    cfg.run.graft_donors = ["kick"]
+    with pytest.raises(ValueError, match=r"graft_arms 3: no train clips for run.graft_donors \['kick'\]"):
+        load_training_clips(cfg)
 
 
 def test_evaluate_full_clips_and_report(bank, tmp_path):

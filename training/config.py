@@ -183,6 +183,13 @@ class RunConfig:
     """If non-empty, only clips whose content starts with one of these prefixes are used."""
     max_clips: int = 0
     """If > 0, use at most this many clips (smoke tests)."""
+    graft_arms: int = 0
+    """If > 0, add this many train clips made by :func:`sim.motion.graft_arms`: a train clip whose content
+    starts with one of ``graft_bases`` with the arms of one starting with one of ``graft_donors`` (both drawn
+    from the train split with the run's seed, the donor from a random frame): walking with raised or waving
+    arms, what the test-only "musical" style does and no train walk shows (from session 20)."""
+    graft_bases: list[str] = field(default_factory=lambda: ["walk"])
+    graft_donors: list[str] = field(default_factory=lambda: ["wave", "raise-up", "bye", "guide", "call", "respond"])
     seed_checkpoint: str = "policies/teacher/checkpoint.pt"
     """With --resume and no checkpoint in out_dir: continue from this committed checkpoint (and its
     train_log.csv beside it), so a fresh clone picks the run up where the last session left it."""
