@@ -7,6 +7,9 @@
 - ``physhmr motion render lib.npz --clip NAME --out clip.mp4``: kinematic playback, offscreen
   MuJoCo (MUJOCO_GL=egl or osmesa), shadows and reflections off, written with OpenCV 'mp4v'.
 - ``physhmr motion export-bvh lib.npz --clip NAME --out clip.bvh``: our skeleton as BVH.
+- ``physhmr motion graft lib.npz --split-file test_split.txt --count 30 --with-bases --out g.npz``: train walks
+  with a train gesture's arms (``sim.motion.graft_arms``; what ``run.graft_arms`` adds to training), for the
+  benchmark (``bench quality --library g.npz --split-file g.split.txt``).
 
 Heavy imports (mujoco, OpenCV) happen inside the commands, so ``physhmr --help`` stays fast and
 ``MUJOCO_GL`` can still be chosen before mujoco loads.
@@ -210,6 +213,28 @@ def _export_bvh(args: argparse.Namespace) -> int:
     return 0
 
 
+def _graft(args: argparse.Namespace) -> int:
+    from physhmr.sim.motion import MotionError, MotionLibrary, grafted_clips, in_split, read_split_file
+
+    lib = MotionLibrary.load(args.library)
+    test = read_split_file(args.split_file) if args.split_file else []
+    train = [c for c in lib if not in_split(c.name, c.meta.get("source", ""), test)]
+    try:
+        grafts = grafted_clips(train, args.count, args.bases.split(","), args.donors.split(","), args.seed)
+    except MotionError as exc:
+        raise _cli_error(str(exc)) from None
+    clips = list(grafts)
+    if args.with_bases:
+        names = {c.name.split("+arms-")[0] for c in grafts}
+        clips += [lib[n] for n in sorted(names)]
+    out = MotionLibrary(clips).save(args.out)
+    split = Path(args.out).with_suffix(".split.txt")
+    split.write_text("".join(f"{c.name}\n" for c in clips))
+    print(f"wrote {out}: {len(grafts)} grafted clips" + (f" + {len(clips) - len(grafts)} bases" if args.with_bases else "")
+          + f"; {split} lists them all (bench quality --library {out} --split-file {split})")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("motion", help="motion clips: BVH import, library, rendering")
     s = p.add_subparsers(dest="motion_command", metavar="MOTION_COMMAND", required=True)
@@ -246,6 +271,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--width", type=int, default=640)
     r.add_argument("--height", type=int, default=480)
     r.set_defaults(func=_render)
+
+    g = s.add_parser("graft", help="a library of clips with another clip's arms (walks with a gesture's arms), "
+                     "drawn from a library's train split as run.graft_arms draws them")
+    g.add_argument("library")
+    g.add_argument("--out", required=True, help="output library .npz (a split file naming its clips is written beside it)")
+    g.add_argument("--count", type=int, default=30)
+    g.add_argument("--seed", type=int, default=0, help="the run.seed whose draws to repeat (default 0)")
+    g.add_argument("--split-file", default=None, help="draw only from clips NOT in this split (e.g. test_split.txt)")
+    g.add_argument("--bases", default="walk", help="comma list of base content prefixes (default walk)")
+    g.add_argument("--donors", default="wave,raise-up,bye,guide,call,respond",
+                   help="comma list of donor content prefixes")
+    g.add_argument("--with-bases", action="store_true", help="also write the base clips unchanged (a paired control)")
+    g.set_defaults(func=_graft)
 
     e = s.add_parser("export-bvh", help="write a clip as BVH of our skeleton")
     e.add_argument("library", help="library .npz or single-clip .npz")

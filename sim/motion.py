@@ -431,9 +431,34 @@ def graft_arms(base: MotionClip, donor: MotionClip, start: int = 0, name: str | 
     hinges = base.hinges.copy()
     arms = list(ARM_HINGES)
     hinges[:, arms] = donor.hinges[idx][:, arms]
-    meta = {**base.meta, "graft_arms": donor.name, "graft_start": str(int(start))}
+    meta = {**base.meta, "style": f"{base.meta.get('style', '') or '?'}+arms", "graft_arms": donor.name,
+            "graft_start": str(int(start))}
     return MotionClip.from_hinges(name or f"{base.name}+arms-{donor.name}-{int(start)}", base.fps, base.root_pos,
                                   base.root_quat, hinges, meta)
+
+
+def grafted_clips(train: Sequence[MotionClip], count: int, bases: Sequence[str], donors: Sequence[str],
+                  seed: int) -> list[MotionClip]:
+    """``count`` clips of ``sim.motion.graft_arms``: a base whose content starts with one of ``bases``, the arms
+    of a donor whose content starts with one of ``donors`` from a random frame; all drawn from ``train`` (the
+    train split) with ``seed``, so a resumed run rebuilds the same clips."""
+    def having(prefixes):
+        return [c for c in train if str(c.meta.get("content", "")).startswith(tuple(prefixes))]
+
+    base_pool, donor_pool = having(bases), having(donors)
+    if not base_pool or not donor_pool:
+        which = f"base contents {list(bases)}" if not base_pool else f"donor contents {list(donors)}"
+        raise MotionError(f"graft {count} clips: no clips of the {which} (run.graft_bases / run.graft_donors)")
+    rng = np.random.default_rng([int(seed), 20])
+    out, names = [], set()
+    for _ in range(int(count)):
+        b = base_pool[rng.integers(len(base_pool))]
+        d = donor_pool[rng.integers(len(donor_pool))]
+        g = graft_arms(b, d, int(rng.integers(d.num_frames)))
+        if g.name not in names:  # the same pair and frame drawn twice: once
+            names.add(g.name)
+            out.append(g)
+    return out
 
 
 def library_meta(path: str | Path) -> list[tuple[str, dict]]:

@@ -267,3 +267,28 @@ def test_graft_arms_takes_the_donors_arms_and_keeps_the_rest():
         graft_arms(base, donor, start=99)
     with pytest.raises(MotionError, match="fps.*resample one first"):
         graft_arms(base, donor.resample(60.0))
+
+
+def test_motion_graft_cli_writes_grafts_their_bases_and_a_split(tmp_path, capsys):
+    from dataclasses import replace
+
+    from physhmr.runtime.cli import build_parser
+    from physhmr.sim.procedural import walk, wave
+
+    clips = [replace(walk(duration=1.0), name="d_walk_calm_001", meta={"content": "walk", "style": "calm"}),
+             replace(walk(duration=1.0, speed=0.8), name="d_walk_calm_002", meta={"content": "walk", "style": "calm"}),
+             replace(wave(duration=1.0), name="d_wave_calm_001", meta={"content": "wave", "style": "calm"})]
+    MotionLibrary(clips).save(tmp_path / "lib.npz")
+    (tmp_path / "split.txt").write_text("d_walk_calm_002\n")  # a test clip: never a base
+    a = build_parser().parse_args(["motion", "graft", str(tmp_path / "lib.npz"), "--split-file", str(tmp_path / "split.txt"),
+                                   "--count", "2", "--with-bases", "--out", str(tmp_path / "g.npz")])
+    assert a.func(a) == 0
+    g = MotionLibrary.load(tmp_path / "g.npz")
+    grafts = [c for c in g if "+arms-" in c.name]
+    assert grafts and all(c.name.startswith("d_walk_calm_001+arms-d_wave_calm_001-") for c in grafts)
+    assert all(c.meta["style"] == "calm+arms" for c in grafts) and "d_walk_calm_001" in g.names
+    assert (tmp_path / "g.split.txt").read_text().split() == g.names
+    a = build_parser().parse_args(["motion", "graft", str(tmp_path / "lib.npz"), "--donors", "kick", "--out",
+                                   str(tmp_path / "x.npz")])
+    with pytest.raises(Exception, match=r"no clips of the donor contents \['kick'\]"):
+        a.func(a)

@@ -432,7 +432,7 @@ def test_training_clips_exclude_test_split(tmp_path):
     assert all(g.name.startswith("dataset-1_walk_active_001+arms-dataset-2_wave-left-hand_elderly_001-") for g in grafts)
     assert [g.name for g in load_training_clips(cfg)[0] if "+arms-" in g.name] == [g.name for g in grafts]
     cfg.run.graft_donors = ["kick"]
-    with pytest.raises(ValueError, match=r"graft_arms 3: no train clips for run.graft_donors \['kick'\]"):
+    with pytest.raises(ValueError, match=r"graft 3 clips: no clips of the donor contents \['kick'\]"):
         load_training_clips(cfg)
 
 

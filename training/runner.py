@@ -71,35 +71,11 @@ def load_training_clips(cfg: TeacherConfig):
     if cfg.run.max_clips > 0:
         clips = clips[:cfg.run.max_clips]
     if cfg.run.graft_arms > 0:
+        from physhmr.sim.motion import grafted_clips
         clips = clips + grafted_clips(train, cfg.run.graft_arms, cfg.run.graft_bases, cfg.run.graft_donors, cfg.run.seed)
     if not clips:
         raise ValueError(f"no training clips left in {lib_path} after removing the test split and filters")
     return clips, sorted(test)
-
-
-def grafted_clips(train: list, count: int, bases: list[str], donors: list[str], seed: int) -> list:
-    """``count`` clips of ``sim.motion.graft_arms``: a base whose content starts with one of ``bases``, the arms
-    of a donor whose content starts with one of ``donors`` from a random frame; all drawn from ``train`` (the
-    train split) with ``seed``, so a resumed run rebuilds the same clips."""
-    from physhmr.sim.motion import graft_arms
-
-    def having(prefixes):
-        return [c for c in train if str(c.meta.get("content", "")).startswith(tuple(prefixes))]
-
-    base_pool, donor_pool = having(bases), having(donors)
-    if not base_pool or not donor_pool:
-        raise ValueError(f"run.graft_arms {count}: no train clips for "
-                         f"{'run.graft_bases ' + str(bases) if not base_pool else 'run.graft_donors ' + str(donors)}")
-    rng = np.random.default_rng([int(seed), 20])
-    out, names = [], set()
-    for _ in range(int(count)):
-        b = base_pool[rng.integers(len(base_pool))]
-        d = donor_pool[rng.integers(len(donor_pool))]
-        g = graft_arms(b, d, int(rng.integers(d.num_frames)))
-        if g.name not in names:  # the same pair and frame drawn twice: once
-            names.add(g.name)
-            out.append(g)
-    return out
 
 
 class Curriculum:
