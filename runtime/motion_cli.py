@@ -220,7 +220,8 @@ def _graft(args: argparse.Namespace) -> int:
     test = read_split_file(args.split_file) if args.split_file else []
     train = [c for c in lib if not in_split(c.name, c.meta.get("source", ""), test)]
     try:
-        grafts = grafted_clips(train, args.count, args.bases.split(","), args.donors.split(","), args.seed)
+        grafts = grafted_clips(train, args.count, args.bases.split(","), args.donors.split(","), args.seed,
+                               sides=args.sides, mirror=args.mirror)
     except MotionError as exc:
         raise _cli_error(str(exc)) from None
     clips = list(grafts)
@@ -282,6 +283,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--bases", default="walk", help="comma list of base content prefixes (default walk)")
     g.add_argument("--donors", default="wave,raise-up,bye,guide,call,respond",
                    help="comma list of donor content prefixes")
+    g.add_argument("--sides", action="store_true", help="each arm from its own donor and frame (run.graft_sides)")
+    g.add_argument("--mirror", type=float, default=0.0,
+                   help="chance an arm comes mirrored from the donor's other side (run.graft_mirror; default 0)")
     g.add_argument("--with-bases", action="store_true", help="also write the base clips unchanged (a paired control)")
     g.set_defaults(func=_graft)
 

@@ -404,6 +404,13 @@ class MotionLibrary:
 ARM_JOINTS = ("Thorax", "Shoulder", "Elbow", "Wrist", "Hand")
 ARM_HINGES = tuple(i for i, n in enumerate(sk.HINGE_NAMES) if n.split("_")[1] in ARM_JOINTS)
 """The hinges of both arms (collar to hand), which :func:`graft_arms` takes from its donor."""
+_SIDE_HINGES = {side: [i for i in ARM_HINGES if sk.HINGE_NAMES[i].startswith(side + "_")] for side in "LR"}
+# the other side's hinge of each arm hinge (L_Elbow_x <-> R_Elbow_x), and the sign a mirror image gives it: the
+# reflection through the body's sagittal (x-z) plane turns a rotation about x or z the other way, one about y not
+_MIRROR_OF = {side: [sk.HINGE_NAMES.index(("R" if side == "L" else "L") + sk.HINGE_NAMES[i][1:]) for i in _SIDE_HINGES[side]]
+              for side in "LR"}
+_MIRROR_SIGN = {side: np.array([1.0 if sk.HINGE_NAMES[i].endswith("_y") else -1.0 for i in _SIDE_HINGES[side]])
+                for side in "LR"}
 
 
 def ping_pong(index: np.ndarray, n: int) -> np.ndarray:
@@ -417,31 +424,57 @@ def ping_pong(index: np.ndarray, n: int) -> np.ndarray:
     return np.where(k < n, k, period - k)
 
 
-def graft_arms(base: MotionClip, donor: MotionClip, start: int = 0, name: str | None = None) -> MotionClip:
+def mirror_arm(hinges: np.ndarray, side: str) -> np.ndarray:
+    """The ``side`` ("L" / "R") arm's hinges (T, 15) that mirror the other arm of ``hinges`` (T, 69): the
+    other side's pose reflected through the sagittal plane (a right-hand wave becomes a left-hand one)."""
+    h = np.asarray(hinges, np.float64)
+    return h[:, _MIRROR_OF[side]] * _MIRROR_SIGN[side]
+
+
+def _arm_from(donor: MotionClip, start: int, mirrored: bool, side: str, frames: int, fps: float) -> np.ndarray:
+    if abs(fps - donor.fps) > 1e-6:
+        raise MotionError(f"graft_arms: base at {fps} fps, donor {donor.name!r} at {donor.fps} fps (resample one first)")
+    if not 0 <= int(start) < donor.num_frames:
+        raise MotionError(f"graft_arms: start {start} outside donor {donor.name!r} ({donor.num_frames} frames)")
+    h = donor.hinges[ping_pong(int(start) + np.arange(frames), donor.num_frames)]
+    return mirror_arm(h, side) if mirrored else h[:, _SIDE_HINGES[side]]
+
+
+def graft_arms(base: MotionClip, donor: MotionClip, start: int = 0, name: str | None = None, *,
+               mirror: bool = False, right: tuple[MotionClip, int, bool] | None = None) -> MotionClip:
     """``base`` (its root and every hinge but the arms') with the arms of ``donor`` from its frame ``start``
     on (played back and forth where the donor is shorter): a walk with a gesture's arms, the combination
     the Bandai-Namco train split lacks and its test-only "musical" style is made of (arms raised while
-    walking).  The arms keep the donor's pose relative to the chest; FK recomputes every body."""
-    if abs(base.fps - donor.fps) > 1e-6:
-        raise MotionError(f"graft_arms: base {base.name!r} at {base.fps} fps, donor {donor.name!r} at {donor.fps} fps "
-                          "(resample one first)")
-    if not 0 <= int(start) < donor.num_frames:
-        raise MotionError(f"graft_arms: start {start} outside donor {donor.name!r} ({donor.num_frames} frames)")
-    idx = ping_pong(int(start) + np.arange(base.num_frames), donor.num_frames)
+    walking).  The arms keep the donor's pose relative to the chest; FK recomputes every body.
+
+    ``mirror``: the left arm is the donor's right one mirrored (and, without ``right``, the right arm its left
+    one).  ``right`` = (donor, start, mirror): the right arm from another donor, so the two arms combine
+    poses no single clip has."""
+    T = base.num_frames
     hinges = base.hinges.copy()
-    arms = list(ARM_HINGES)
-    hinges[:, arms] = donor.hinges[idx][:, arms]
+    hinges[:, _SIDE_HINGES["L"]] = _arm_from(donor, start, mirror, "L", T, base.fps)
+    rd, rs, rm = right if right is not None else (donor, start, mirror)
+    hinges[:, _SIDE_HINGES["R"]] = _arm_from(rd, rs, rm, "R", T, base.fps)
     meta = {**base.meta, "style": f"{base.meta.get('style', '') or '?'}+arms", "graft_arms": donor.name,
             "graft_start": str(int(start))}
-    return MotionClip.from_hinges(name or f"{base.name}+arms-{donor.name}-{int(start)}", base.fps, base.root_pos,
-                                  base.root_quat, hinges, meta)
+    m = "m" if mirror else ""
+    if right is None:
+        default = f"{base.name}+arms-{donor.name}-{int(start)}{m}"
+    else:
+        meta.update(graft_right=rd.name, graft_right_start=str(int(rs)))
+        default = f"{base.name}+L-{donor.name}-{int(start)}{m}+R-{rd.name}-{int(rs)}{'m' if rm else ''}"
+    if mirror or (right is not None and rm):
+        meta["graft_mirror"] = ("L" if mirror else "") + ("R" if (rm if right is not None else mirror) else "")
+    return MotionClip.from_hinges(name or default, base.fps, base.root_pos, base.root_quat, hinges, meta)
 
 
 def grafted_clips(train: Sequence[MotionClip], count: int, bases: Sequence[str], donors: Sequence[str],
-                  seed: int) -> list[MotionClip]:
+                  seed: int, *, sides: bool = False, mirror: float = 0.0) -> list[MotionClip]:
     """``count`` clips of ``sim.motion.graft_arms``: a base whose content starts with one of ``bases``, the arms
     of a donor whose content starts with one of ``donors`` from a random frame; all drawn from ``train`` (the
-    train split) with ``seed``, so a resumed run rebuilds the same clips."""
+    train split) with ``seed``, so a resumed run rebuilds the same clips.  ``sides``: each arm from its own
+    donor and frame; ``mirror``: the chance that an arm (with ``sides``) or both (without) come mirrored
+    from the donor's other side (defaults: the draws of session 20's first run, unchanged)."""
     def having(prefixes):
         return [c for c in train if str(c.meta.get("content", "")).startswith(tuple(prefixes))]
 
@@ -449,12 +482,23 @@ def grafted_clips(train: Sequence[MotionClip], count: int, bases: Sequence[str],
     if not base_pool or not donor_pool:
         which = f"base contents {list(bases)}" if not base_pool else f"donor contents {list(donors)}"
         raise MotionError(f"graft {count} clips: no clips of the {which} (run.graft_bases / run.graft_donors)")
+    if not 0.0 <= float(mirror) <= 1.0:
+        raise MotionError(f"graft: mirror {mirror!r} is a probability in [0, 1] (run.graft_mirror)")
     rng = np.random.default_rng([int(seed), 20])
     out, names = [], set()
+
+    def arm():
+        d = donor_pool[rng.integers(len(donor_pool))]
+        return d, int(rng.integers(d.num_frames)), bool(mirror > 0 and rng.random() < mirror)
+
     for _ in range(int(count)):
         b = base_pool[rng.integers(len(base_pool))]
-        d = donor_pool[rng.integers(len(donor_pool))]
-        g = graft_arms(b, d, int(rng.integers(d.num_frames)))
+        if sides:
+            (d, s, m), r = arm(), arm()
+            g = graft_arms(b, d, s, mirror=m, right=r)
+        else:
+            d, s, m = arm()
+            g = graft_arms(b, d, s, mirror=m)
         if g.name not in names:  # the same pair and frame drawn twice: once
             names.add(g.name)
             out.append(g)

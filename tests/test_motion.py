@@ -292,3 +292,42 @@ def test_motion_graft_cli_writes_grafts_their_bases_and_a_split(tmp_path, capsys
                                    str(tmp_path / "x.npz")])
     with pytest.raises(Exception, match=r"no clips of the donor contents \['kick'\]"):
         a.func(a)
+
+
+def test_mirrored_and_two_donor_grafts():
+    """A mirrored arm is the other arm's reflection through the sagittal plane (to the model's own few-mm
+    asymmetry; unmirrored it is tens of cm off); ``right=`` takes the right arm from another donor."""
+    from physhmr.sim.motion import ARM_HINGES, graft_arms, grafted_clips, mirror_arm
+
+    T = 4
+    rng = np.random.default_rng(0)
+    h = np.zeros((T, sk.NUM_HINGES))
+    h[:, list(ARM_HINGES)] = rng.uniform(-0.8, 0.8, (T, len(ARM_HINGES)))
+    root_p, root_q = np.tile([0.0, 0.0, 1.0], (T, 1)), np.tile([1.0, 0.0, 0.0, 0.0], (T, 1))
+    a = MotionClip.from_hinges("a", 30.0, root_p, root_q, h)
+    m = graft_arms(a, a, 0, mirror=True)
+    names = list(sk.BODY_NAMES)
+    for j in ("Elbow", "Wrist", "Hand"):
+        reflected = a.body_pos[:, names.index("R_" + j)] * [1.0, -1.0, 1.0]
+        assert np.abs(m.body_pos[:, names.index("L_" + j)] - reflected).max() < 0.02
+        assert np.abs(a.body_pos[:, names.index("L_" + j)] - reflected).max() > 0.1
+    np.testing.assert_array_equal(mirror_arm(m.hinges, "R"), h[:, [i for i in ARM_HINGES if sk.HINGE_NAMES[i][0] == "R"]])
+    assert m.meta["graft_mirror"] == "LR" and m.name.endswith("-0m")
+    b = MotionClip.from_hinges("b", 30.0, root_p, root_q, -h)
+    two = graft_arms(a, a, 1, right=(b, 2, False))
+    lh = [i for i in ARM_HINGES if sk.HINGE_NAMES[i].startswith("L_")]
+    rh = [i for i in ARM_HINGES if sk.HINGE_NAMES[i].startswith("R_")]
+    np.testing.assert_array_equal(two.hinges[:, lh], h[[1, 2, 3, 2]][:, lh])
+    np.testing.assert_array_equal(two.hinges[:, rh], -h[[2, 3, 2, 1]][:, rh])
+    assert two.name == "a+L-a-1+R-b-2" and two.meta["graft_right"] == "b"
+    walks = [replace_meta(a, "w1", "walk"), replace_meta(b, "w2", "walk")]
+    donors = [replace_meta(a, "g1", "wave"), replace_meta(b, "g2", "wave")]
+    g = grafted_clips(walks + donors, 6, ["walk"], ["wave"], 3, sides=True, mirror=0.5)
+    assert g and all("+L-g" in c.name and "+R-g" in c.name for c in g)
+    assert grafted_clips(walks + donors, 6, ["walk"], ["wave"], 3, sides=True, mirror=0.5)[0].name == g[0].name
+    with pytest.raises(MotionError, match="mirror 2.0 is a probability"):
+        grafted_clips(walks + donors, 1, ["walk"], ["wave"], 0, mirror=2.0)
+
+
+def replace_meta(clip, name, content):
+    return MotionClip.from_hinges(name, clip.fps, clip.root_pos, clip.root_quat, clip.hinges, {"content": content})

@@ -190,6 +190,12 @@ class RunConfig:
     arms, what the test-only "musical" style does and no train walk shows (from session 20)."""
     graft_bases: list[str] = field(default_factory=lambda: ["walk"])
     graft_donors: list[str] = field(default_factory=lambda: ["wave", "raise-up", "bye", "guide", "call", "respond"])
+    graft_sides: bool = False
+    """Each grafted arm from its own donor and frame (the two arms then combine poses no clip has)."""
+    graft_mirror: float = 0.0
+    """The chance a grafted arm comes mirrored from its donor's other side (``sim.motion.mirror_arm``): the
+    musical walks' left-arm poses lie 31 degrees (RMS over its 4 joints, median frame) from every train
+    clip's left arm, 17 from their right arms mirrored."""
     seed_checkpoint: str = "policies/teacher/checkpoint.pt"
     """With --resume and no checkpoint in out_dir: continue from this committed checkpoint (and its
     train_log.csv beside it), so a fresh clone picks the run up where the last session left it."""

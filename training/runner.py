@@ -72,7 +72,8 @@ def load_training_clips(cfg: TeacherConfig):
         clips = clips[:cfg.run.max_clips]
     if cfg.run.graft_arms > 0:
         from physhmr.sim.motion import grafted_clips
-        clips = clips + grafted_clips(train, cfg.run.graft_arms, cfg.run.graft_bases, cfg.run.graft_donors, cfg.run.seed)
+        clips = clips + grafted_clips(train, cfg.run.graft_arms, cfg.run.graft_bases, cfg.run.graft_donors, cfg.run.seed,
+                                      sides=cfg.run.graft_sides, mirror=cfg.run.graft_mirror)
     if not clips:
         raise ValueError(f"no training clips left in {lib_path} after removing the test split and filters")
     return clips, sorted(test)
