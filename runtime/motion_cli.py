@@ -226,7 +226,7 @@ def _graft(args: argparse.Namespace) -> int:
         raise _cli_error(str(exc)) from None
     clips = list(grafts)
     if args.with_bases:
-        names = {c.name.split("+arms-")[0] for c in grafts}
+        names = {c.meta["graft_base"] for c in grafts}
         clips += [lib[n] for n in sorted(names)]
     out = MotionLibrary(clips).save(args.out)
     split = Path(args.out).with_suffix(".split.txt")

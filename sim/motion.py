@@ -455,8 +455,8 @@ def graft_arms(base: MotionClip, donor: MotionClip, start: int = 0, name: str | 
     hinges[:, _SIDE_HINGES["L"]] = _arm_from(donor, start, mirror, "L", T, base.fps)
     rd, rs, rm = right if right is not None else (donor, start, mirror)
     hinges[:, _SIDE_HINGES["R"]] = _arm_from(rd, rs, rm, "R", T, base.fps)
-    meta = {**base.meta, "style": f"{base.meta.get('style', '') or '?'}+arms", "graft_arms": donor.name,
-            "graft_start": str(int(start))}
+    meta = {**base.meta, "style": f"{base.meta.get('style', '') or '?'}+arms", "graft_base": base.name,
+            "graft_arms": donor.name, "graft_start": str(int(start))}
     m = "m" if mirror else ""
     if right is None:
         default = f"{base.name}+arms-{donor.name}-{int(start)}{m}"

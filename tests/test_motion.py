@@ -281,11 +281,12 @@ def test_motion_graft_cli_writes_grafts_their_bases_and_a_split(tmp_path, capsys
     MotionLibrary(clips).save(tmp_path / "lib.npz")
     (tmp_path / "split.txt").write_text("d_walk_calm_002\n")  # a test clip: never a base
     a = build_parser().parse_args(["motion", "graft", str(tmp_path / "lib.npz"), "--split-file", str(tmp_path / "split.txt"),
-                                   "--count", "2", "--with-bases", "--out", str(tmp_path / "g.npz")])
+                                   "--count", "2", "--with-bases", "--sides", "--mirror", "0.5", "--out", str(tmp_path / "g.npz")])
     assert a.func(a) == 0
     g = MotionLibrary.load(tmp_path / "g.npz")
-    grafts = [c for c in g if "+arms-" in c.name]
-    assert grafts and all(c.name.startswith("d_walk_calm_001+arms-d_wave_calm_001-") for c in grafts)
+    grafts = [c for c in g if "graft_base" in c.meta]
+    assert grafts and all(c.name.startswith("d_walk_calm_001+L-d_wave_calm_001-") and "+R-d_wave_calm_001-" in c.name
+                          for c in grafts)
     assert all(c.meta["style"] == "calm+arms" for c in grafts) and "d_walk_calm_001" in g.names
     assert (tmp_path / "g.split.txt").read_text().split() == g.names
     a = build_parser().parse_args(["motion", "graft", str(tmp_path / "lib.npz"), "--donors", "kick", "--out",
@@ -319,7 +320,7 @@ def test_mirrored_and_two_donor_grafts():
     rh = [i for i in ARM_HINGES if sk.HINGE_NAMES[i].startswith("R_")]
     np.testing.assert_array_equal(two.hinges[:, lh], h[[1, 2, 3, 2]][:, lh])
     np.testing.assert_array_equal(two.hinges[:, rh], -h[[2, 3, 2, 1]][:, rh])
-    assert two.name == "a+L-a-1+R-b-2" and two.meta["graft_right"] == "b"
+    assert two.name == "a+L-a-1+R-b-2" and two.meta["graft_right"] == "b" and two.meta["graft_base"] == "a"
     walks = [replace_meta(a, "w1", "walk"), replace_meta(b, "w2", "walk")]
     donors = [replace_meta(a, "g1", "wave"), replace_meta(b, "g2", "wave")]
     g = grafted_clips(walks + donors, 6, ["walk"], ["wave"], 3, sides=True, mirror=0.5)
