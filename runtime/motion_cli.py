@@ -214,11 +214,10 @@ def _export_bvh(args: argparse.Namespace) -> int:
 
 
 def _graft(args: argparse.Namespace) -> int:
-    from physhmr.sim.motion import MotionError, MotionLibrary, grafted_clips, in_split, read_split_file
+    from physhmr.sim.motion import MotionError, MotionLibrary, grafted_clips
 
     lib = MotionLibrary.load(args.library)
-    test = read_split_file(args.split_file) if args.split_file else []
-    train = [c for c in lib if not in_split(c.name, c.meta.get("source", ""), test)]
+    train = [lib[n] for n in (lib.split_names(args.split_file)[0] if args.split_file else lib.names)]
     try:
         grafts = grafted_clips(train, args.count, args.bases.split(","), args.donors.split(","), args.seed,
                                sides=args.sides, mirror=args.mirror)

@@ -463,8 +463,8 @@ def graft_arms(base: MotionClip, donor: MotionClip, start: int = 0, name: str | 
     else:
         meta.update(graft_right=rd.name, graft_right_start=str(int(rs)))
         default = f"{base.name}+L-{donor.name}-{int(start)}{m}+R-{rd.name}-{int(rs)}{'m' if rm else ''}"
-    if mirror or (right is not None and rm):
-        meta["graft_mirror"] = ("L" if mirror else "") + ("R" if (rm if right is not None else mirror) else "")
+    if mirror or rm:
+        meta["graft_mirror"] = ("L" if mirror else "") + ("R" if rm else "")
     return MotionClip.from_hinges(name or default, base.fps, base.root_pos, base.root_quat, hinges, meta)
 
 
