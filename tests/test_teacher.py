@@ -540,3 +540,35 @@ def test_tilted_about_lowest_keeps_the_support_point_and_tilts_by_the_angle():
     # tilting about x lifts the +y side: the head moves toward -y
     head = sk.SITE_NAMES.index("nose")
     assert s2[0, head, 1] < sites[0, head, 1] - 0.05
+
+
+def test_graft_share_max_caps_the_grafted_clips_sampling_share():
+    """``env.graft_share_max``: the grafted clips (their meta names a graft base) together get at most that
+    share of the hard-negative sampling weight however often they fail; below the cap, and with the cap off,
+    the weights are the failure EMAs plus the floor as before."""
+    import dataclasses
+
+    from physhmr.sim.motion import MotionClip, graft_arms
+
+    def clip(name, amp):
+        c = standing_wave_clip(T=40, name=name, amp=amp)
+        return MotionClip.from_hinges(name, c.fps, c.root_pos, c.root_quat, c.hinges, {"content": "wave"})
+
+    base, donor = clip("w_base", 0.5), clip("w_donor", 0.3)
+    clips = [base, donor] + [graft_arms(base, donor, start=s) for s in (0, 5, 10)]
+    b = ReferenceBank.from_clips(clips)
+    np.testing.assert_array_equal(b.grafted, [False, False, True, True, True])
+    cfg = _cfg("/tmp/unused")
+    off = ImitationEnv(b, cfg.env, cfg.reward, seed=0)
+    capped = ImitationEnv(b, dataclasses.replace(cfg.env, graft_share_max=0.25), cfg.reward, seed=0)
+    for env in (off, capped):
+        env.fail_ema[:] = [0.05, 0.05, 0.9, 0.9, 0.9]  # the grafts fail most: hard-negative mining favours them
+    w_off, w_cap = off.clip_weights(), capped.clip_weights()
+    assert w_off[2:].sum() > 0.8 and w_cap[2:].sum() == pytest.approx(0.25)
+    np.testing.assert_allclose(w_cap[:2] / w_cap[0], w_off[:2] / w_off[0])  # within each group: as before
+    np.testing.assert_allclose(w_cap[2:] / w_cap[2], w_off[2:] / w_off[2])
+    clips_drawn, _ = capped._sample(20000)
+    assert abs(np.isin(clips_drawn, [2, 3, 4]).mean() - 0.25) < 0.02
+    for env in (off, capped):
+        env.fail_ema[:] = [0.9, 0.9, 0.0, 0.0, 0.0]  # under the cap: untouched
+    np.testing.assert_allclose(capped.clip_weights(), off.clip_weights())

@@ -49,6 +49,11 @@ class EnvConfig:
     hard_negative_floor: float = 0.05
     """Every clip keeps at least this sampling weight relative to failure rate 1."""
     hard_negative_ema: float = 0.2
+    graft_share_max: float = 0.0
+    """If > 0, the grafted clips (``run.graft_arms``) together get at most this share of the sampling weight
+    (their hard-negative weights scaled down together).  Measured (session 21): uncapped, 200 grafted walks that
+    fail often took 58 % of the student's episodes, the gestures' share fell 34 → 16 % and their falls rose
+    (runs with a fall 21 → 37 %)."""
     curriculum: list[list[str]] = field(default_factory=lambda: [
         ["walk"],
         ["bow", "bye", "byebye", "guide", "respond", "call", "wave", "raise-up"],

@@ -134,6 +134,14 @@ class ImitationEnv:
             w = self.fail_ema[self.active] + self.cfg.hard_negative_floor
         else:
             w = np.ones(len(self.active))
+        cap = self.cfg.graft_share_max
+        if cap > 0 and self.bank.grafted is not None:
+            g = self.bank.grafted[self.active]
+            share = w[g].sum() / w.sum()
+            if g.any() and not g.all() and share > cap:
+                # scale the grafted weights together so that they sum to cap of the total
+                w = w.astype(np.float64, copy=True)
+                w[g] *= cap * w[~g].sum() / ((1.0 - cap) * w[g].sum())
         return w / w.sum()
 
     def _sample(self, k: int) -> tuple[np.ndarray, np.ndarray]:

@@ -27,6 +27,8 @@ class ReferenceBank:
     body_angvel: np.ndarray
     hinges: np.ndarray   # (F, 69)
     dof_vel: np.ndarray  # (F, 69)
+    grafted: np.ndarray | None = None
+    """(C,) bool: the clip was made by :func:`sim.motion.graft_arms` (its meta names a ``graft_base``)."""
 
     @classmethod
     def from_clips(cls, clips) -> "ReferenceBank":
@@ -42,8 +44,10 @@ class ReferenceBank:
         lengths = np.array([len(c.hinges) for c in clips], dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
         cat = lambda a: np.concatenate([np.asarray(getattr(c, a), np.float64) for c in clips], axis=0)  # noqa: E731
-        contents = [str((getattr(c, "meta", None) or {}).get("content", "")) for c in clips]
-        return cls(names=[c.name for c in clips], contents=contents, starts=starts, lengths=lengths,
+        metas = [getattr(c, "meta", None) or {} for c in clips]
+        contents = [str(m.get("content", "")) for m in metas]
+        grafted = np.array(["graft_base" in m for m in metas], bool)
+        return cls(names=[c.name for c in clips], contents=contents, starts=starts, lengths=lengths, grafted=grafted,
                    body_pos=cat("body_pos"), body_quat=cat("body_quat"), body_vel=cat("body_vel"),
                    body_angvel=cat("body_angvel"), hinges=cat("hinges"), dof_vel=cat("dof_vel"))
 
