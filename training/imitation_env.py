@@ -135,12 +135,10 @@ class ImitationEnv:
         else:
             w = np.ones(len(self.active))
         cap = self.cfg.graft_share_max
-        if cap > 0 and self.bank.grafted is not None:
+        if cap > 0:
             g = self.bank.grafted[self.active]
-            share = w[g].sum() / w.sum()
-            if g.any() and not g.all() and share > cap:
-                # scale the grafted weights together so that they sum to cap of the total
-                w = w.astype(np.float64, copy=True)
+            if g.any() and not g.all() and w[g].sum() > cap * w.sum():
+                # scale the grafted weights (w is this call's own array) together so that they sum to cap of the total
                 w[g] *= cap * w[~g].sum() / ((1.0 - cap) * w[g].sum())
         return w / w.sum()
 

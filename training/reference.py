@@ -27,7 +27,7 @@ class ReferenceBank:
     body_angvel: np.ndarray
     hinges: np.ndarray   # (F, 69)
     dof_vel: np.ndarray  # (F, 69)
-    grafted: np.ndarray | None = None
+    grafted: np.ndarray
     """(C,) bool: the clip was made by :func:`sim.motion.graft_arms` (its meta names a ``graft_base``)."""
 
     @classmethod
