@@ -50,3 +50,19 @@ def test_tennis_replay_is_deterministic(tmp_path):
     assert recs[0]["person"].any()
     for k in FIELDS:
         np.testing.assert_array_equal(recs[0][k], recs[1][k], err_msg=k)
+
+
+@pytest.mark.skipif(not TENNIS.is_file(), reason=f"shared data absent: {TENNIS} (set PHYSHMR_SHARED)")
+def test_video_modes_score_every_mode_on_the_live_runs_camera_ticks(tmp_path):
+    """The replays know the camera from tick 0, the live run only once its estimate is ready: every mode's
+    metrics must cover the live run's ticks, not each its own."""
+    pytest.importorskip("physhmr.runtime.kin", reason="needs the kinematic estimator (issue 5)")
+    from physhmr.training.bench_policies import camera_ticks, recording_metrics, video_modes
+    rows = video_modes(TENNIS, tmp_path, ["kinematic", "track"], max_frames=72)
+    live, replay = camera_ticks(tmp_path / "kinematic.npz"), camera_ticks(tmp_path / "track.npz")
+    assert 0 < live.sum() < 72 and replay.all() and len(replay) == 72  # the live estimate needs ~60 ticks
+    assert rows[0]["ticks"] == rows[1]["ticks"] == live.sum()
+    assert rows[1]["resets_scored"] <= rows[1]["resets"]
+    assert recording_metrics(tmp_path / "track.npz")["ticks"] == 72  # its own ticks: all of them
+    with pytest.raises(ValueError, match="tick mask"):
+        recording_metrics(tmp_path / "track.npz", np.ones(5, bool))

@@ -257,10 +257,18 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
 # ----------------------------------------------------------------------------- real video, whole pipeline
 
 
-def recording_metrics(path: str | Path) -> dict:
+def camera_ticks(path: str | Path) -> np.ndarray:
+    """(T,) bool: the ticks of a ``physhmr run`` recording that have a camera model."""
+    from physhmr.runtime.recording import load_recording
+
+    return np.isfinite(load_recording(path)["camera_K"]).all(axis=(1, 2))
+
+
+def recording_metrics(path: str | Path, ticks: np.ndarray | None = None) -> dict:
     """From a ``physhmr run`` recording: FS / HV / penetration / jitter of the avatar (FK of its qpos) and
     the 2D reprojection error of its keypoint sites against the detector's keypoints (px), on the
-    ticks with a camera model."""
+    ticks with a camera model — and, given ``ticks`` ((T,) bool), only on those of them; ``resets_scored``:
+    the fall resets on those ticks."""
     from physhmr.runtime.recording import load_recording
     from physhmr.sim import metrics as M
     from physhmr.sim.motion import Kinematics
@@ -268,6 +276,11 @@ def recording_metrics(path: str | Path) -> dict:
 
     rec = load_recording(path)
     ok = np.isfinite(rec["camera_K"]).all(axis=(1, 2))
+    if ticks is not None:
+        ticks = np.asarray(ticks, bool)
+        if ticks.shape != ok.shape:
+            raise ValueError(f"{path}: {len(ok)} ticks recorded, the tick mask has {len(ticks)}")
+        ok &= ticks
     q = rec["qpos"][ok]
     bpos, _, _ = Kinematics()(q[:, :3], q[:, 3:7], q[:, 7:])
     err = []
@@ -275,20 +288,25 @@ def recording_metrics(path: str | Path) -> dict:
                                rec["keypoints_conf"][ok]):
         pr, _ = project_points(np.asarray(sp, np.float64), K, T)
         err.append(M.reprojection_error(pr, px[sk.SITE_BLAZEPOSE], c[sk.SITE_BLAZEPOSE]))
-    return {"ticks": int(ok.sum()), "reprojection_px": float(np.nanmean(err)), **M.plausibility(bpos, 30.0)}
+    from physhmr.runtime.recording import FLAG_RESET
+
+    return {"ticks": int(ok.sum()), "resets_scored": int(((rec["flags"][ok] & FLAG_RESET) != 0).sum()),
+            "reprojection_px": float(np.nanmean(err)), **M.plausibility(bpos, 30.0)}
 
 
 def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: str | Path | None = None,
                 student: str | Path | None = None, max_frames: int = 0,
                 reset_velocity: float | None = None, reset_balance_speed: float | None = None,
                 start_velocity: float | None = None, fall_head_drop: float | None = None) -> list[dict]:
-    """``video`` through the whole runtime once per mode (BlazePose runs once: the kinematic run's
-    recording is replayed for the others); per mode the fall resets and :func:`recording_metrics`."""
+    """``video`` through the whole runtime once per mode (BlazePose runs once: the first mode's recording
+    is replayed for the others); per mode the fall resets and :func:`recording_metrics` on the same ticks:
+    those on which the first (live) run had its camera model.  A replay knows the camera from its first
+    tick, the live run only once its estimate is ready (~2 s in), so each mode's own ticks would differ."""
     from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rows, first = [], None
+    rows, first, ticks = [], None, None
     for mode in modes:
         rec = out / f"{mode}.npz"
         cfg = PipelineConfig(mode=mode, record=str(rec), telemetry=str(out / f"{mode}.jsonl"), progress=False,
@@ -306,9 +324,9 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
         src = open_source(str(first or video), cfg)
         s = Pipeline(src, cfg).run()
         if first is None:
-            first = rec
+            first, ticks = rec, camera_ticks(rec)
         rows.append({"mode": s.mode, "ticks_total": s.ticks, "resets": s.resets, "early_falls": s.early_falls,
                      "moving_starts": s.moving_starts,
                      "diverged": s.diverged,
-                     "nan_skipped": s.nan_skipped, **recording_metrics(rec)})
+                     "nan_skipped": s.nan_skipped, **recording_metrics(rec, ticks)})
     return rows

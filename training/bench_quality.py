@@ -417,8 +417,10 @@ def _run_cli(args) -> int:
         rows = video_modes(video, out, [m for m in args.video_modes.split(",") if m], args.teacher, args.student,
                            reset_velocity=args.reset_velocity, reset_balance_speed=args.reset_balance_speed,
                            start_velocity=args.start_velocity, fall_head_drop=args.fall_head_drop)
-        cols = ["ticks", "resets", "reprojection_px", "fs", "hv", "penetration", "jitter"]
+        cols = ["ticks", "resets", "resets_scored", "reprojection_px", "fs", "hv", "penetration", "jitter"]
         lines = [f"# {video.name} through the whole pipeline, per mode (no ground truth)", "",
+                 "Every mode scored on the same ticks: those with the live run's camera model (`ticks`); "
+                 "`resets`: the whole run's fall resets, `resets_scored`: those on the scored ticks.", "",
                  "| mode | " + " | ".join(cols) + " |", "|" + "---|" * (1 + len(cols))]
         lines += ["| " + r["mode"] + " | " + " | ".join(f"{r[c]:.1f}" if isinstance(r[c], float) else str(r[c])
                                                       for c in cols) + " |" for r in rows]
