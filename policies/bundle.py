@@ -159,9 +159,13 @@ def load_bundle(folder: str | Path, *, kind: str | None = None, verify_hashes: b
     if mode not in ACTION_MODES:
         _fail(folder, "action.mode", mode, ACTION_MODES)
     want = expected_header(man["kind"], mode)
-    for fld in ("format", "obs_spec_version", "obs_spec_hash", "physics_spec_version", "skeleton_version"):
+    for fld in ("format", "obs_spec_version", "obs_spec_hash", "skeleton_version"):
         if man[fld] != want[fld]:
             _fail(folder, fld, man[fld], want[fld])
+    physics_ok = (PHYSICS_SPEC.version, *PHYSICS_SPEC.loads_versions)
+    if man["physics_spec_version"] not in physics_ok:
+        _fail(folder, "physics_spec_version", man["physics_spec_version"],
+              physics_ok[0] if len(physics_ok) == 1 else " or ".join(map(str, physics_ok)))
     if list(man["joint_names"]) != want["joint_names"]:
         bad = next((i for i, (a, b) in enumerate(zip(man["joint_names"], want["joint_names"])) if a != b),
                    min(len(man["joint_names"]), len(want["joint_names"])))

@@ -44,6 +44,8 @@ def build_spec(physics: PhysicsSpec = PHYSICS_SPEC, *, fixed_root: bool = False,
     opt.cone = _CONES[physics.cone]
     opt.gravity = [0.0, 0.0, physics.gravity]
     spec.compiler.degree = False
+    spec.default.geom.solref = list(physics.contact_solref)
+    spec.default.geom.solimp = list(physics.contact_solimp)
     spec.visual.quality.shadowsize = 0
 
     world = spec.worldbody

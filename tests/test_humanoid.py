@@ -97,6 +97,33 @@ def test_drop_from_1m_lands_finite():
     assert np.linalg.norm(sim.qvel[0]) < 5.0  # settled, not exploding
 
 
+def _landing_sink(physics: PhysicsSpec, speed: float = 1.5) -> float:
+    """Deepest floor contact (m, positive = below) of the standing pose landing feet first at ``speed``."""
+    m = humanoid.build_model(physics)
+    d = mujoco.MjData(m)
+    d.qpos[2] += 0.01
+    d.qvel[2] = -speed
+    deepest = 0.0
+    for _ in range(120):
+        mujoco.mj_step(m, d)
+        if d.ncon:
+            deepest = max(deepest, -min(c.dist for c in d.contact[:d.ncon]))
+    return deepest
+
+
+def test_feet_land_without_sinking_into_the_floor():
+    """Version 2's contact time constant: MuJoCo's 0.02 s default let a landing foot sink ~12 mm (the walk
+    HV came from it); 0.01 s keeps it under 6 mm.  The static sink stays below 1 mm."""
+    assert PHYSICS_SPEC.contact_solref[0] >= 2 * PHYSICS_SPEC.timestep  # MuJoCo's stable minimum
+    assert _landing_sink(PHYSICS_SPEC) < 0.006
+    assert _landing_sink(PhysicsSpec(contact_solref=(0.02, 1.0))) > 0.009
+    m = humanoid.build_model()
+    d = mujoco.MjData(m)
+    for _ in range(480):
+        mujoco.mj_step(m, d)
+    assert d.ncon and -min(c.dist for c in d.contact[:d.ncon]) < 0.001
+
+
 def _settle_time(y, dt, target, band=0.02):
     err = np.abs(y - target) > band * abs(target)
     idx = np.nonzero(err)[0]
@@ -224,6 +251,8 @@ def test_divergence_is_reported():
     t[0] = 1e9
     div = v.step(t)
     assert div.tolist() == [True, False]
+    # the contract: the caller resets a diverged simulation to a pose of its choice; then it steps clean
+    v.reset([0], [0, 0, sk.standing_height()], [1, 0, 0, 0], np.zeros(69))
     assert v.step(np.zeros((2, 69))).tolist() == [False, False]
 
 

@@ -129,6 +129,17 @@ def test_bundle_refusals_name_the_field(bundle_dir, field, edit):
         load_bundle(bundle_dir)
 
 
+def test_bundle_of_an_earlier_physics_spec_named_in_loads_versions_loads(bundle_dir):
+    from physhmr.sim.physics_spec import PHYSICS_SPEC
+    assert PHYSICS_SPEC.version not in PHYSICS_SPEC.loads_versions
+    for v in PHYSICS_SPEC.loads_versions:
+        _edit(bundle_dir, lambda m: m.__setitem__("physics_spec_version", v))
+        assert load_bundle(bundle_dir).manifest["physics_spec_version"] == v
+    _edit(bundle_dir, lambda m: m.__setitem__("physics_spec_version", PHYSICS_SPEC.version + 1))
+    with pytest.raises(BundleError, match="physics_spec_version"):
+        load_bundle(bundle_dir)
+
+
 def test_bundle_refuses_altered_file_and_missing_manifest(bundle_dir, tmp_path):
     with open(bundle_dir / "policy.onnx", "ab") as f:
         f.write(b"\0")
