@@ -30,7 +30,7 @@ foot-box corner below -3 mm on 60 % of the frames, below -8 mm on 20 %), and the
 on the stance frames varied with it — the walk HV of the student was 12.0 mm² against the mocap's
 0.5.  At 0.01 s (2.4 simulation steps; MuJoCo wants at least 2) the same policies, not retrained,
 score HV 3.8 on the 138 test-walk runs (docs/student.md, session 22); a 1.5 m/s feet-first landing
-sinks 4 mm instead of 12 (tests/test_humanoid.py).  The static sink of a standing pose is < 1 mm
+sinks 5 mm instead of 12 (tests/test_humanoid.py).  The static sink of a standing pose is < 1 mm
 either way (it is set by ``contact_solimp``, unchanged).  Bundles of version 1 load (``loads_versions``):
 version 2 changes nothing but the contact time constant, and they were measured again under it.
 """

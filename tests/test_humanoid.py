@@ -97,6 +97,11 @@ def test_drop_from_1m_lands_finite():
     assert np.linalg.norm(sim.qvel[0]) < 5.0  # settled, not exploding
 
 
+def _deepest_contact(d: mujoco.MjData) -> float:
+    """How far (m) the deepest floor contact of ``d`` is below the floor (0 without contacts)."""
+    return max(0.0, -min(c.dist for c in d.contact[:d.ncon])) if d.ncon else 0.0
+
+
 def _landing_sink(physics: PhysicsSpec, speed: float = 1.5) -> float:
     """Deepest floor contact (m, positive = below) of the standing pose landing feet first at ``speed``."""
     m = humanoid.build_model(physics)
@@ -106,8 +111,7 @@ def _landing_sink(physics: PhysicsSpec, speed: float = 1.5) -> float:
     deepest = 0.0
     for _ in range(120):
         mujoco.mj_step(m, d)
-        if d.ncon:
-            deepest = max(deepest, -min(c.dist for c in d.contact[:d.ncon]))
+        deepest = max(deepest, _deepest_contact(d))
     return deepest
 
 
@@ -121,7 +125,7 @@ def test_feet_land_without_sinking_into_the_floor():
     d = mujoco.MjData(m)
     for _ in range(480):
         mujoco.mj_step(m, d)
-    assert d.ncon and -min(c.dist for c in d.contact[:d.ncon]) < 0.001
+    assert d.ncon and _deepest_contact(d) < 0.001
 
 
 def _settle_time(y, dt, target, band=0.02):

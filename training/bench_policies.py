@@ -257,25 +257,30 @@ def v2a_method(ctx, variant: str = "", student: str | Path | None = None) -> Cal
 # ----------------------------------------------------------------------------- real video, whole pipeline
 
 
-def camera_ticks(path: str | Path) -> np.ndarray:
-    """(T,) bool: the ticks of a ``physhmr run`` recording that have a camera model."""
+def _recording(rec):
+    """A loaded ``physhmr run`` recording: ``rec`` itself, or the one at that path."""
     from physhmr.runtime.recording import load_recording
 
-    return np.isfinite(load_recording(path)["camera_K"]).all(axis=(1, 2))
+    return load_recording(rec) if isinstance(rec, (str, Path)) else rec
 
 
-def recording_metrics(path: str | Path, ticks: np.ndarray | None = None) -> dict:
+def camera_ticks(rec) -> np.ndarray:
+    """(T,) bool: the ticks of a ``physhmr run`` recording (or its path) that have a camera model."""
+    return np.isfinite(_recording(rec)["camera_K"]).all(axis=(1, 2))
+
+
+def recording_metrics(path, ticks: np.ndarray | None = None) -> dict:
     """From a ``physhmr run`` recording: FS / HV / penetration / jitter of the avatar (FK of its qpos) and
     the 2D reprojection error of its keypoint sites against the detector's keypoints (px), on the
     ticks with a camera model — and, given ``ticks`` ((T,) bool), only on those of them; ``resets_scored``:
-    the fall resets on those ticks."""
-    from physhmr.runtime.recording import load_recording
+    the fall resets on those ticks.  ``path``: the recording's path, or the recording loaded."""
+    from physhmr.runtime.recording import FLAG_RESET
     from physhmr.sim import metrics as M
     from physhmr.sim.motion import Kinematics
     from physhmr.sim.rays import project_points
 
-    rec = load_recording(path)
-    ok = np.isfinite(rec["camera_K"]).all(axis=(1, 2))
+    rec = _recording(path)
+    ok = camera_ticks(rec)
     if ticks is not None:
         ticks = np.asarray(ticks, bool)
         if ticks.shape != ok.shape:
@@ -288,8 +293,6 @@ def recording_metrics(path: str | Path, ticks: np.ndarray | None = None) -> dict
                                rec["keypoints_conf"][ok]):
         pr, _ = project_points(np.asarray(sp, np.float64), K, T)
         err.append(M.reprojection_error(pr, px[sk.SITE_BLAZEPOSE], c[sk.SITE_BLAZEPOSE]))
-    from physhmr.runtime.recording import FLAG_RESET
-
     return {"ticks": int(ok.sum()), "resets_scored": int(((rec["flags"][ok] & FLAG_RESET) != 0).sum()),
             "reprojection_px": float(np.nanmean(err)), **M.plausibility(bpos, 30.0)}
 
@@ -303,6 +306,7 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
     those on which the first (live) run had its camera model.  A replay knows the camera from its first
     tick, the live run only once its estimate is ready (~2 s in), so each mode's own ticks would differ."""
     from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
+    from physhmr.runtime.recording import load_recording
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -323,10 +327,11 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
             cfg.fall_head_drop = fall_head_drop
         src = open_source(str(first or video), cfg)
         s = Pipeline(src, cfg).run()
+        recorded = load_recording(rec)
         if first is None:
-            first, ticks = rec, camera_ticks(rec)
+            first, ticks = rec, camera_ticks(recorded)
         rows.append({"mode": s.mode, "ticks_total": s.ticks, "resets": s.resets, "early_falls": s.early_falls,
                      "moving_starts": s.moving_starts,
                      "diverged": s.diverged,
-                     "nan_skipped": s.nan_skipped, **recording_metrics(rec, ticks)})
+                     "nan_skipped": s.nan_skipped, **recording_metrics(recorded, ticks)})
     return rows
