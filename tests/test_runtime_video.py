@@ -66,3 +66,58 @@ def test_video_modes_score_every_mode_on_the_live_runs_camera_ticks(tmp_path):
     assert recording_metrics(tmp_path / "track.npz")["ticks"] == 72  # its own ticks: all of them
     with pytest.raises(ValueError, match="tick mask"):
         recording_metrics(tmp_path / "track.npz", np.ones(5, bool))
+
+
+def test_kin_view_copy_is_an_exact_view_of_the_live_avatar(tmp_path):
+    """``video_modes``' ``MODE@kin-view`` input: the live avatar's sites seen through the live camera, the
+    detector's other landmarks and the camera-less ticks as recorded; scored against the live keypoints."""
+    import dataclasses
+
+    from _runtime_helpers import synthetic
+    from physhmr.runtime.pipeline import Pipeline, PipelineConfig
+    from physhmr.runtime.recording import FIELDS, Recorder, load_recording
+    from physhmr.sim import procedural
+    from physhmr.sim import skeleton as sk
+    from physhmr.sim.rays import project_points
+    from physhmr.training.bench_policies import kin_view_recording, recording_metrics, video_modes
+
+    wave = procedural.wave(duration=2.0)
+    opened, _ = synthetic(wave)
+    cfg = PipelineConfig(mode="kinematic", record=str(tmp_path / "a.npz"), progress=False)
+    Pipeline(opened, cfg).run()
+    a = load_recording(tmp_path / "a.npz")
+    # a "detector" that disagrees with the avatar: keypoints 20 px off, world landmarks 1.3 x, no camera
+    # model for the first 10 ticks (as a live run before its estimate)
+    live = Recorder(tmp_path / "live.npz", {"source": "test"}, fps=30.0)
+    for i in range(len(a["tick"])):
+        row = {k: a[k][i] for k in FIELDS}
+        row["keypoints_px"] = row["keypoints_px"] + np.float32(20.0)
+        row["keypoints_world"] = row["keypoints_world"] * np.float32(1.3)
+        if i < 10:
+            row["camera_K"] = np.full((3, 3), np.nan)
+            row["camera_T"] = np.full((4, 4), np.nan)
+        live.append(**row)
+    live.close()
+    live = load_recording(tmp_path / "live.npz")
+    view = load_recording(kin_view_recording(live, tmp_path / "view.npz"))
+    ids = sk.SITE_BLAZEPOSE
+    other = np.setdiff1d(np.arange(33), ids)
+    cam = np.arange(len(live["tick"])) >= 10
+    pr, _ = project_points(np.asarray(live["site_pos"][cam], np.float64), live["camera_K"][cam], live["camera_T"][cam])
+    np.testing.assert_allclose(view["keypoints_px"][cam][:, ids], pr, atol=1e-2)
+    np.testing.assert_array_equal(view["keypoints_px"][~cam], live["keypoints_px"][~cam])
+    np.testing.assert_array_equal(view["keypoints_px"][:, other], live["keypoints_px"][:, other])
+    np.testing.assert_array_equal(view["qpos"], live["qpos"])
+    assert view.summary["world_scale"] == pytest.approx(1.3, rel=0.02)  # the detector's scale, kept
+    hip = 0.5 * (live["site_pos"][cam][:, sk.SITE_INDEX["left_hip"]] + live["site_pos"][cam][:, sk.SITE_INDEX["right_hip"]])
+    spread = np.linalg.norm(view["keypoints_world"][cam][:, ids], axis=-1).mean()
+    assert spread == pytest.approx(1.3 * np.linalg.norm(live["site_pos"][cam] - hip[:, None], axis=-1).mean(), rel=0.02)
+    # the avatar reprojects exactly onto the view, and 20 px (x and y) off the live keypoints
+    assert recording_metrics(live, keypoints_of=view)["reprojection_px"] < 0.05
+    assert recording_metrics(live)["reprojection_px"] == pytest.approx(20.0 * np.sqrt(2.0), abs=1.0)
+    with pytest.raises(ValueError, match="keypoints' recording has"):
+        recording_metrics(live, keypoints_of=dataclasses.replace(a, data={k: v[:5] for k, v in a.data.items()}))
+    with pytest.raises(ValueError, match="unknown input 'foo'"):
+        video_modes(tmp_path / "none.mp4", tmp_path / "o", ["kinematic", "v2a@foo"])
+    with pytest.raises(ValueError, match="a live mode must come first"):
+        video_modes(tmp_path / "none.mp4", tmp_path / "o", ["v2a@kin-view"])

@@ -269,11 +269,13 @@ def camera_ticks(rec) -> np.ndarray:
     return np.isfinite(_recording(rec)["camera_K"]).all(axis=(1, 2))
 
 
-def recording_metrics(path, ticks: np.ndarray | None = None) -> dict:
+def recording_metrics(path, ticks: np.ndarray | None = None, keypoints_of=None) -> dict:
     """From a ``physhmr run`` recording: FS / HV / penetration / jitter of the avatar (FK of its qpos) and
     the 2D reprojection error of its keypoint sites against the detector's keypoints (px), on the
     ticks with a camera model — and, given ``ticks`` ((T,) bool), only on those of them; ``resets_scored``:
-    the fall resets on those ticks.  ``path``: the recording's path, or the recording loaded."""
+    the fall resets on those ticks.  ``path``: the recording's path, or the recording loaded;
+    ``keypoints_of``: another recording of the same ticks (or its path) whose detector keypoints are scored
+    against instead (a replay of :func:`kin_view_recording`'s copy is scored against the live run's)."""
     from physhmr.runtime.recording import FLAG_RESET
     from physhmr.sim import metrics as M
     from physhmr.sim.motion import Kinematics
@@ -286,15 +288,66 @@ def recording_metrics(path, ticks: np.ndarray | None = None) -> dict:
         if ticks.shape != ok.shape:
             raise ValueError(f"{path}: {len(ok)} ticks recorded, the tick mask has {len(ticks)}")
         ok &= ticks
+    kp = rec if keypoints_of is None else _recording(keypoints_of)
+    if len(kp["tick"]) != len(ok):
+        raise ValueError(f"{path}: {len(ok)} ticks recorded, the keypoints' recording has {len(kp['tick'])}")
     q = rec["qpos"][ok]
     bpos, _, _ = Kinematics()(q[:, :3], q[:, 3:7], q[:, 7:])
     err = []
-    for K, T, sp, px, c in zip(rec["camera_K"][ok], rec["camera_T"][ok], rec["site_pos"][ok], rec["keypoints_px"][ok],
-                               rec["keypoints_conf"][ok]):
+    for K, T, sp, px, c in zip(rec["camera_K"][ok], rec["camera_T"][ok], rec["site_pos"][ok], kp["keypoints_px"][ok],
+                               kp["keypoints_conf"][ok]):
         pr, _ = project_points(np.asarray(sp, np.float64), K, T)
         err.append(M.reprojection_error(pr, px[sk.SITE_BLAZEPOSE], c[sk.SITE_BLAZEPOSE]))
     return {"ticks": int(ok.sum()), "resets_scored": int(((rec["flags"][ok] & FLAG_RESET) != 0).sum()),
             "reprojection_px": float(np.nanmean(err)), **M.plausibility(bpos, 30.0)}
+
+
+KIN_VIEW = "kin-view"
+"""``video_modes`` suffix (``v2a@kin-view``): the mode replayed on :func:`kin_view_recording`'s copy."""
+
+
+def kin_view_recording(live, path: str | Path) -> Path:
+    """A copy of a live ``physhmr run`` recording (or its path) whose 19 site landmarks — pixels, world
+    landmarks, confidences — are an exact view of the live run's own avatar sites (in kinematic mode:
+    Kin's reconstruction) through its camera model, written to ``path``.  Replayed, a policy sees the motion
+    Kin reconstructed with no detector error: rays that a humanoid pose fits, world landmarks consistent
+    with them.  The world landmarks keep the detector's scale (one ratio, the median over the ticks);
+    ticks without a camera model, and the 14 landmarks the humanoid does not carry, are kept as recorded."""
+    from physhmr.runtime.recording import FIELDS, Recorder
+    from physhmr.runtime.synthetic_view import view_sites
+
+    rec = _recording(live)
+    ok = camera_ticks(rec)
+    if not ok.any():
+        raise ValueError(f"{getattr(rec, 'path', live)}: no tick has a camera model; nothing to view")
+    if not np.isfinite(rec["site_pos"][ok]).all():
+        raise ValueError(f"{getattr(rec, 'path', live)}: non-finite avatar sites on ticks with a camera model")
+    ids = sk.SITE_BLAZEPOSE
+    views = {}
+    ratios = []
+    for i in np.nonzero(ok)[0]:
+        v = view_sites(np.asarray(rec["site_pos"][i], np.float64)[None], rec["camera_K"][i], rec["camera_T"][i],
+                       tuple(int(x) for x in rec["image_size"][i]))
+        views[i] = v
+        w_rec, w_view = np.asarray(rec["keypoints_world"][i][ids], np.float64), v.world[0][ids]
+        n_view = np.linalg.norm(w_view, axis=-1).mean()
+        if rec["pose_found"][i] and np.isfinite(w_rec).all() and n_view > 0:
+            ratios.append(np.linalg.norm(w_rec, axis=-1).mean() / n_view)
+    scale = float(np.median(ratios)) if ratios else 1.0
+    meta = {k: v for k, v in rec.meta.items()
+            if k not in ("format", "version", "fps", "fields", "modes", "flags", "body_names", "site_names")}
+    meta["kin_view_of"] = str(getattr(rec, "path", ""))
+    out = Recorder(path, meta, fps=rec.fps)
+    for i in range(len(rec["tick"])):
+        row = {k: rec[k][i] for k in FIELDS}
+        if i in views:
+            v = views[i]
+            px, world, conf = row["keypoints_px"].copy(), row["keypoints_world"].copy(), row["keypoints_conf"].copy()
+            px[ids], world[ids], conf[ids] = v.landmarks_px[0][ids], scale * v.world[0][ids], v.confidence[0][ids]
+            row.update(keypoints_px=px, keypoints_world=world, keypoints_conf=conf, pose_found=True)
+        out.append(**row)
+    out.close({"kin_view_of": meta["kin_view_of"], "world_scale": scale})
+    return Path(path)
 
 
 def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: str | Path | None = None,
@@ -304,16 +357,26 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
     """``video`` through the whole runtime once per mode (BlazePose runs once: the first mode's recording
     is replayed for the others); per mode the fall resets and :func:`recording_metrics` on the same ticks:
     those on which the first (live) run had its camera model.  A replay knows the camera from its first
-    tick, the live run only once its estimate is ready (~2 s in), so each mode's own ticks would differ."""
+    tick, the live run only once its estimate is ready (~2 s in), so each mode's own ticks would differ.
+    ``MODE@kin-view`` (after a first live mode) replays MODE on :func:`kin_view_recording`'s copy of the live
+    recording — the motion Kin reconstructed, seen without detector error — scored against the live run's
+    detector keypoints: what of a mode's error the detector's observations cause and what the motion does."""
     from physhmr.runtime.pipeline import Pipeline, PipelineConfig, open_source
     from physhmr.runtime.recording import load_recording
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    rows, first, ticks = [], None, None
-    for mode in modes:
-        rec = out / f"{mode}.npz"
-        cfg = PipelineConfig(mode=mode, record=str(rec), telemetry=str(out / f"{mode}.jsonl"), progress=False,
+    for k, name in enumerate(modes):  # every name checked before anything runs
+        view = name.partition("@")[2]
+        if view and view != KIN_VIEW:
+            raise ValueError(f"video mode {name!r}: unknown input {view!r} (expected MODE or MODE@{KIN_VIEW})")
+        if view and k == 0:
+            raise ValueError(f"video mode {name!r}: a live mode must come first (its recording is what is viewed)")
+    rows, first, ticks, kin_view = [], None, None, None
+    for name in modes:
+        mode, _, view = name.partition("@")
+        rec = out / f"{name}.npz"
+        cfg = PipelineConfig(mode=mode, record=str(rec), telemetry=str(out / f"{name}.jsonl"), progress=False,
                              max_frames=max_frames,
                              policy=str(student) if (student and mode == "v2a") else None,
                              teacher=str(teacher) if teacher else None)
@@ -325,13 +388,16 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
             cfg.start_velocity = start_velocity
         if fall_head_drop is not None:
             cfg.fall_head_drop = fall_head_drop
-        src = open_source(str(first or video), cfg)
+        if view and kin_view is None:
+            kin_view = kin_view_recording(first, out / f"input@{KIN_VIEW}.npz")
+        src = open_source(str(kin_view if view else (first or video)), cfg)
         s = Pipeline(src, cfg).run()
         recorded = load_recording(rec)
         if first is None:
             first, ticks = rec, camera_ticks(recorded)
-        rows.append({"mode": s.mode, "ticks_total": s.ticks, "resets": s.resets, "early_falls": s.early_falls,
+        rows.append({"mode": name, "ticks_total": s.ticks, "resets": s.resets, "early_falls": s.early_falls,
                      "moving_starts": s.moving_starts,
                      "diverged": s.diverged,
-                     "nan_skipped": s.nan_skipped, **recording_metrics(recorded, ticks)})
+                     "nan_skipped": s.nan_skipped,
+                     **recording_metrics(recorded, ticks, keypoints_of=first if view else None)})
     return rows

@@ -723,7 +723,9 @@ def register(sub) -> None:
     q.add_argument("--video", default=None, help="real-video mode (no ground truth)")
     q.add_argument("--video-encoder", action="store_true", help="real-video mode: Kin with the encoder")
     q.add_argument("--video-modes", default=None, help="real-video mode through the whole pipeline, once per mode "
-                   "(e.g. kinematic,track,v2a): fall resets, FS/HV/penetration, reprojection of the avatar's sites")
+                   "(e.g. kinematic,track,v2a): fall resets, FS/HV/penetration, reprojection of the avatar's sites; "
+                   "MODE@kin-view (after the live first mode): MODE on an exact view of the live run's own avatar "
+                   "(in kinematic mode Kin's reconstruction) -- the motion without the detector's errors")
     q.add_argument("--hfov", type=float, default=60.0, help="real-video mode: guessed horizontal FOV")
     q.add_argument("--reset-balance-speed", type=float, default=None,
                    help="physics rows: resets while Kin's root is slower than this (m/s) are tipped over the feet "
