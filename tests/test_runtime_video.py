@@ -96,16 +96,20 @@ def test_kin_view_copy_is_an_exact_view_of_the_live_avatar(tmp_path):
         if i < 10:
             row["camera_K"] = np.full((3, 3), np.nan)
             row["camera_T"] = np.full((4, 4), np.nan)
+        if 20 <= i < 23:  # the detector lost the person: no view there either
+            row["pose_found"] = False
         live.append(**row)
     live.close()
     live = load_recording(tmp_path / "live.npz")
     view = load_recording(kin_view_recording(live, tmp_path / "view.npz"))
     ids = sk.SITE_BLAZEPOSE
     other = np.setdiff1d(np.arange(33), ids)
-    cam = np.arange(len(live["tick"])) >= 10
+    cam = (np.arange(len(live["tick"])) >= 10) & live["pose_found"]
+    assert (~live["pose_found"]).sum() == 3
     pr, _ = project_points(np.asarray(live["site_pos"][cam], np.float64), live["camera_K"][cam], live["camera_T"][cam])
     np.testing.assert_allclose(view["keypoints_px"][cam][:, ids], pr, atol=1e-2)
     np.testing.assert_array_equal(view["keypoints_px"][~cam], live["keypoints_px"][~cam])
+    np.testing.assert_array_equal(view["pose_found"], live["pose_found"])
     np.testing.assert_array_equal(view["keypoints_px"][:, other], live["keypoints_px"][:, other])
     np.testing.assert_array_equal(view["qpos"], live["qpos"])
     assert view.summary["world_scale"] == pytest.approx(1.3, rel=0.02)  # the detector's scale, kept
@@ -113,8 +117,10 @@ def test_kin_view_copy_is_an_exact_view_of_the_live_avatar(tmp_path):
     spread = np.linalg.norm(view["keypoints_world"][cam][:, ids], axis=-1).mean()
     assert spread == pytest.approx(1.3 * np.linalg.norm(live["site_pos"][cam] - hip[:, None], axis=-1).mean(), rel=0.02)
     # the avatar reprojects exactly onto the view, and 20 px (x and y) off the live keypoints
-    assert recording_metrics(live, keypoints_of=view)["reprojection_px"] < 0.05
-    assert recording_metrics(live)["reprojection_px"] == pytest.approx(20.0 * np.sqrt(2.0), abs=1.0)
+    found = np.asarray(live["pose_found"], bool)
+    assert recording_metrics(live, found, keypoints_of=view)["reprojection_px"] < 0.05
+    assert recording_metrics(live, found)["reprojection_px"] == pytest.approx(20.0 * np.sqrt(2.0), abs=1.0)
+    assert recording_metrics(live, keypoints_of=view)["reprojection_px"] > 0.5  # the 3 lost ticks: as recorded
     with pytest.raises(ValueError, match="keypoints' recording has"):
         recording_metrics(live, keypoints_of=dataclasses.replace(a, data={k: v[:5] for k, v in a.data.items()}))
     with pytest.raises(ValueError, match="unknown input 'foo'"):

@@ -312,7 +312,8 @@ def kin_view_recording(live, path: str | Path) -> Path:
     Kin's reconstruction) through its camera model, written to ``path``.  Replayed, a policy sees the motion
     Kin reconstructed with no detector error: rays that a humanoid pose fits, world landmarks consistent
     with them.  The world landmarks keep the detector's scale (one ratio, the median over the ticks);
-    ticks without a camera model, and the 14 landmarks the humanoid does not carry, are kept as recorded."""
+    ticks without a camera model or without a person, and the 14 landmarks the humanoid does not carry, are
+    kept as recorded."""
     from physhmr.runtime.recording import FIELDS, Recorder
     from physhmr.runtime.synthetic_view import view_sites
 
@@ -325,13 +326,13 @@ def kin_view_recording(live, path: str | Path) -> Path:
     ids = sk.SITE_BLAZEPOSE
     views = {}
     ratios = []
-    for i in np.nonzero(ok)[0]:
+    for i in np.nonzero(ok & rec["pose_found"])[0]:  # a tick without a person stays one
         v = view_sites(np.asarray(rec["site_pos"][i], np.float64)[None], rec["camera_K"][i], rec["camera_T"][i],
                        tuple(int(x) for x in rec["image_size"][i]))
         views[i] = v
         w_rec, w_view = np.asarray(rec["keypoints_world"][i][ids], np.float64), v.world[0][ids]
         n_view = np.linalg.norm(w_view, axis=-1).mean()
-        if rec["pose_found"][i] and np.isfinite(w_rec).all() and n_view > 0:
+        if np.isfinite(w_rec).all() and n_view > 0:
             ratios.append(np.linalg.norm(w_rec, axis=-1).mean() / n_view)
     scale = float(np.median(ratios)) if ratios else 1.0
     meta = {k: v for k, v in rec.meta.items()
@@ -344,7 +345,7 @@ def kin_view_recording(live, path: str | Path) -> Path:
             v = views[i]
             px, world, conf = row["keypoints_px"].copy(), row["keypoints_world"].copy(), row["keypoints_conf"].copy()
             px[ids], world[ids], conf[ids] = v.landmarks_px[0][ids], scale * v.world[0][ids], v.confidence[0][ids]
-            row.update(keypoints_px=px, keypoints_world=world, keypoints_conf=conf, pose_found=True)
+            row.update(keypoints_px=px, keypoints_world=world, keypoints_conf=conf)
         out.append(**row)
     out.close({"kin_view_of": meta["kin_view_of"], "world_scale": scale})
     return Path(path)
