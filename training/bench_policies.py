@@ -373,7 +373,7 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
             raise ValueError(f"video mode {name!r}: unknown input {view!r} (expected MODE or MODE@{KIN_VIEW})")
         if view and k == 0:
             raise ValueError(f"video mode {name!r}: a live mode must come first (its recording is what is viewed)")
-    rows, first, ticks, kin_view = [], None, None, None
+    rows, first, live, ticks, kin_view = [], None, None, None, None  # live: the first run's recording, loaded once
     for name in modes:
         mode, _, view = name.partition("@")
         rec = out / f"{name}.npz"
@@ -390,15 +390,15 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
         if fall_head_drop is not None:
             cfg.fall_head_drop = fall_head_drop
         if view and kin_view is None:
-            kin_view = kin_view_recording(first, out / f"input@{KIN_VIEW}.npz")
+            kin_view = kin_view_recording(live, out / f"input@{KIN_VIEW}.npz")
         src = open_source(str(kin_view if view else (first or video)), cfg)
         s = Pipeline(src, cfg).run()
         recorded = load_recording(rec)
         if first is None:
-            first, ticks = rec, camera_ticks(recorded)
+            first, live, ticks = rec, recorded, camera_ticks(recorded)
         rows.append({"mode": name, "ticks_total": s.ticks, "resets": s.resets, "early_falls": s.early_falls,
                      "moving_starts": s.moving_starts,
                      "diverged": s.diverged,
                      "nan_skipped": s.nan_skipped,
-                     **recording_metrics(recorded, ticks, keypoints_of=first if view else None)})
+                     **recording_metrics(recorded, ticks, keypoints_of=live if view else None)})
     return rows
