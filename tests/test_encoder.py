@@ -100,3 +100,82 @@ def test_encoder_speed_one_core(net_and_onnx, tmp_path):
         enc.step_input(x[t])
     ms = (time.perf_counter() - t0) / len(x) * 1e3
     assert ms < 3.0, ms  # the target is 1 ms; shared CI cores get 3x headroom
+
+
+def _student_with_encoder(folder, onnx_path):
+    """A student bundle (tests/_runtime_helpers) carrying ``onnx_path`` as its encoder copy."""
+    import json
+    import shutil
+
+    from physhmr.policies.bundle import sha256_file
+
+    from _runtime_helpers import make_student_bundle
+
+    folder = make_student_bundle(folder)
+    shutil.copyfile(onnx_path, folder / "encoder.onnx")
+    man = json.loads((folder / "manifest.json").read_text())
+    man["files"]["encoder"]["sha256"] = sha256_file(folder / "encoder.onnx")
+    (folder / "manifest.json").write_text(json.dumps(man))
+    return folder
+
+
+def test_refit_local_head_changes_only_the_joint_rotations(tmp_path):
+    """The refit (session 24: the library's joint conventions moved after the encoder was trained) fits the
+    local-rotation rows of the head to new targets and leaves F_t, the root outputs and the state bit for bit
+    as they were -- in torch, in the exported bundle, and in the student bundle given the new copy; a student
+    whose copy is another encoder is refused."""
+    from physhmr.policies.bundle import load_bundle
+    from physhmr.sim.motion import MotionLibrary
+    from physhmr.training.encoder import (EncoderConfig, outputs_equal, refit_bundle, refit_local_head,
+                                          replace_student_encoder)
+
+    torch.manual_seed(0)
+    net = EncoderNet(hidden=16, layers=1)
+    x = np.stack([_inputs(30) for _ in range(3)])
+    with torch.no_grad():
+        f, rn, r, lr, h = net(torch.from_numpy(x), net.zero_state(3))
+    # targets: root as the net says, joint rotations a different linear read-out of F_t (a moved convention)
+    A = np.random.default_rng(0).normal(0, 0.3, (f.shape[-1], lr.shape[-1])).astype(np.float32)
+    y = np.concatenate([rn.numpy(), r.numpy(), f.numpy() @ A + lr.numpy()], -1)
+    res = refit_local_head(net, {"x": x, "y": y}, ridge=1e-6, warm=0)
+    assert res["after_deg"].max() < 0.5 < res["before_deg"].mean()
+    with torch.no_grad():
+        f2, rn2, r2, lr2, h2 = net(torch.from_numpy(x), net.zero_state(3))
+    for a, b in ((f, f2), (rn, rn2), (r, r2), (h, h2)):
+        assert torch.equal(a, b)
+    assert np.abs(lr2.numpy() - y[..., 12:]).max() < 1e-2
+
+    # the whole path on a library this test makes: bundle exported, a student's copy replaced, another refused
+    lib = MotionLibrary([_named(procedural.wave(2.0, frequency=1.0 + 0.2 * i), f"wave_{i}") for i in range(6)])
+    lib_path = lib.save(tmp_path / "lib.npz")
+    split = tmp_path / "split.txt"
+    split.write_text("wave_5\n")
+    torch.manual_seed(1)
+    net0 = EncoderNet(hidden=16, layers=1)
+    ck = tmp_path / "enc" / "checkpoint.pt"
+    ck.parent.mkdir()
+    cfg = {**EncoderConfig().__dict__, "hidden": 16, "layers": 1, "window": 30, "val_windows": 2, "val_fraction": 0.5}
+    torch.save({"model": net0.state_dict(), "opt": None, "step": 5, "config": cfg, "val_names": []}, ck)
+    export_bundle(ck, ck.parent)
+    same = _student_with_encoder(tmp_path / "student_same", ck.parent / "encoder.onnx")
+    torch.manual_seed(2)
+    other = _student_with_encoder(tmp_path / "student_other",
+                                  export_onnx(EncoderNet(hidden=16, layers=1), tmp_path / "other.onnx", {"steps": 0}))
+    before = (same / "encoder.onnx").read_bytes()
+    rec = refit_bundle(ck, tmp_path / "refit", lib_path, split, windows=6, seed=3, students=[same])
+    assert set(rec["joint_median_deg_after"]) == set(sk.JOINT_BODIES)
+    b = load_bundle(tmp_path / "refit", kind="encoder")
+    assert b.manifest["refit"]["windows"] == 6 and "val/local_deg" in b.manifest["metrics"]
+    assert (same / "encoder.onnx").read_bytes() != before  # replaced ...
+    assert load_bundle(same, kind="student").manifest["encoder"]["refit"]["seed"] == 3  # ... and recorded
+    probe = x[:1]
+    assert all(v == 0.0 for v in outputs_equal(ck.parent / "encoder.onnx", same / "encoder.onnx", probe).values())
+    assert outputs_equal(ck.parent / "encoder.onnx", same / "encoder.onnx", probe, names=("local_rot",))["local_rot"] > 0
+    with pytest.raises(ValueError, match="changes what the student reads"):
+        replace_student_encoder(other, tmp_path / "refit" / "encoder.onnx", probe, rec)
+
+
+def _named(clip, name):
+    import dataclasses
+
+    return dataclasses.replace(clip, name=name, meta={**clip.meta, "content": "wave"})

@@ -152,6 +152,21 @@ def build_windows(lib: MotionLibrary, names: list[str], count: int, window: int,
     return {"x": X, "y": Y}
 
 
+def rotation_metrics(net: "EncoderNet", data: dict[str, np.ndarray], warm: int = 10, prefix: str = "val/") -> dict[str, float]:
+    """Mean geodesic errors (degrees) of the root (t + 1, t) and local rotations on windows ``data``
+    (``warm``: the GRU's first frames of each window left out).  Leaves ``net`` in eval mode."""
+    net.eval()
+    with torch.no_grad():
+        x = torch.from_numpy(data["x"])
+        _, rn, r, lr, _ = net(x, net.zero_state(x.shape[0]))
+    y = data["y"]
+    return {
+        f"{prefix}root_next_deg": float(_rot_err_deg(rn.numpy()[:, warm:], y[:, warm:, 0:6]).mean()),
+        f"{prefix}root_deg": float(_rot_err_deg(r.numpy()[:, warm:], y[:, warm:, 6:12]).mean()),
+        f"{prefix}local_deg": float(_rot_err_deg(lr.numpy()[:, warm:].reshape(-1, 6), y[:, warm:, 12:].reshape(-1, 6)).mean()),
+    }
+
+
 def _rot_err_deg(pred6: np.ndarray, true6: np.ndarray) -> np.ndarray:
     Rp = rot.sixd_to_mat(pred6.astype(np.float64))
     Rt = rot.sixd_to_mat(true6.astype(np.float64))
@@ -216,18 +231,9 @@ class EncoderTrainer:
         return c.w_root_next * l_next + c.w_root * l_root + c.w_local * l_local, (l_next, l_root, l_local)
 
     def evaluate(self) -> dict[str, float]:
-        self.model.eval()
-        with torch.no_grad():
-            x = torch.from_numpy(self.val_data["x"])
-            f, rn, r, lr, _ = self.model(x, self.model.zero_state(x.shape[0]))
+        out = rotation_metrics(self.model, self.val_data)
         self.model.train()
-        y = self.val_data["y"]
-        warm = 10  # skip the GRU's first frames
-        return {
-            "val/root_next_deg": float(_rot_err_deg(rn.numpy()[:, warm:], y[:, warm:, 0:6]).mean()),
-            "val/root_deg": float(_rot_err_deg(r.numpy()[:, warm:], y[:, warm:, 6:12]).mean()),
-            "val/local_deg": float(_rot_err_deg(lr.numpy()[:, warm:].reshape(-1, 6), y[:, warm:, 12:].reshape(-1, 6)).mean()),
-        }
+        return out
 
     def save(self) -> None:
         tmp = self.ckpt_path.with_suffix(".tmp")
@@ -273,6 +279,139 @@ class EncoderTrainer:
                     self.save()
         self.save()
         return row
+
+
+def local_rot_error_by_joint(pred6: np.ndarray, true6: np.ndarray) -> np.ndarray:
+    """(23,) median geodesic error (degrees) per joint of local rotations (..., 138) in 6-D."""
+    e = _rot_err_deg(pred6.reshape(-1, sk.NUM_JOINTS, 6), true6.reshape(-1, sk.NUM_JOINTS, 6))
+    return np.median(e, axis=0)
+
+
+def refit_local_head(net: EncoderNet, data: dict[str, np.ndarray], ridge: float = 1e-3, warm: int = 10,
+                     val: dict[str, np.ndarray] | None = None) -> dict:
+    """Re-fit the local-rotation rows of ``net``'s output head (in place) to ``data``'s targets by ridge
+    least squares on the frozen network's features F_t -- the head is linear in F_t and the training loss
+    is the 6-D squared error, so this is that loss's exact minimiser over those rows.  Every other output
+    (F_t, τ̄_{t+1}, the root orientation, the state) is left bit for bit as it was, so a policy trained on
+    them sees the same inputs; only Kin's joint rotations change.  Used when the motion library's joint
+    conventions moved after the encoder was trained (session 24: the retargeting's stiff spine).
+    ``warm``: the GRU's first frames of each window are left out.  Returns per-joint median errors (deg)
+    before and after on ``val`` (default ``data``)."""
+    net.eval()
+    local = slice(12, OUT_DIM)
+
+    def features(d):
+        with torch.no_grad():
+            f, _, _, lr, _ = net(torch.from_numpy(d["x"]), net.zero_state(d["x"].shape[0]))
+        return f.numpy()[:, warm:].reshape(-1, f.shape[-1]).astype(np.float64), lr.numpy()[:, warm:], d["y"][:, warm:, 12:]
+
+    F, _, Y = features(data)
+    Y = Y.reshape(-1, Y.shape[-1]).astype(np.float64)
+    A = np.concatenate([F, np.ones((len(F), 1))], 1)
+    reg = ridge * len(A) * np.eye(A.shape[1])
+    reg[-1, -1] = 0.0  # the bias is not shrunk
+    W = np.linalg.solve(A.T @ A + reg, A.T @ Y)  # (129, 138)
+    vd = val if val is not None else data
+    _, before, Yv = features(vd)
+    with torch.no_grad():
+        net.head.weight[local] = torch.from_numpy(W[:-1].T.astype(np.float32))
+        net.head.bias[local] = torch.from_numpy(W[-1].astype(np.float32))
+    _, after, _ = features(vd)
+    return {"before_deg": local_rot_error_by_joint(before, Yv), "after_deg": local_rot_error_by_joint(after, Yv),
+            "frames": int(len(F)), "ridge": ridge}
+
+
+PRESERVED_OUTPUTS = ("feature", "root_rot_next", "root_rot", "h")
+"""What a local-head refit leaves unchanged: all a student policy reads of the encoder."""
+
+
+def outputs_equal(a: str | Path, b: str | Path, x: np.ndarray, names=PRESERVED_OUTPUTS) -> dict[str, float]:
+    """Largest absolute difference per named output of two encoder ONNX files on inputs ``x`` (B, T, 119)."""
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    res = []
+    for path in (a, b):
+        s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        hidden = int(s.get_inputs()[1].shape[2])
+        layers = int(s.get_inputs()[1].shape[0]) if isinstance(s.get_inputs()[1].shape[0], int) else 1
+        out = s.run(None, {"x": x.astype(np.float32), "h0": np.zeros((layers, x.shape[0], hidden), np.float32)})
+        res.append(dict(zip(OUTPUT_NAMES, out)))
+    return {n: float(np.abs(res[0][n] - res[1][n]).max()) for n in names}
+
+
+def replace_student_encoder(student: str | Path, encoder_onnx: str | Path, probe_x: np.ndarray, record: dict) -> Path:
+    """Put ``encoder_onnx`` into the student bundle ``student`` in place of its copy -- only when every
+    output the student reads (``PRESERVED_OUTPUTS``) is bit for bit the old copy's on ``probe_x``; the
+    manifest's sha256 and its ``encoder`` block (``record`` under "refit") follow.  Raises ValueError naming
+    the output that differs otherwise (that would need the student re-trained)."""
+    import shutil
+
+    from physhmr.policies.bundle import load_bundle, sha256_file
+
+    folder = Path(student)
+    b = load_bundle(folder, kind="student")
+    old = b.path("encoder")
+    diff = outputs_equal(old, encoder_onnx, probe_x)
+    bad = {k: v for k, v in diff.items() if v != 0.0}
+    if bad:
+        raise ValueError(f"{folder}: the new encoder changes what the student reads ({bad}); re-train the student instead")
+    shutil.copyfile(encoder_onnx, old)
+    man_path = folder / "manifest.json"
+    man = json.loads(man_path.read_text())
+    key = next(k for k, v in man["files"].items() if Path(v["path"]).name == old.name)
+    man["files"][key]["sha256"] = sha256_file(old)
+    man.setdefault("encoder", {})["refit"] = record
+    man_path.write_text(json.dumps(man, indent=2) + "\n")
+    load_bundle(folder, kind="student")  # the manifest checks out
+    return folder
+
+
+def refit_bundle(checkpoint: str | Path, out: str | Path, library: str | Path, split_file: str | Path,
+                 windows: int = 3000, seed: int = 24, ridge: float = 1e-3, students=()) -> dict:
+    """``refit_local_head`` on ``windows`` fresh synthetic windows of ``library``'s train split (validated on
+    its hashed validation share), exported as an encoder bundle at ``out`` with the refit recorded in the
+    manifest; each of ``students`` gets the new encoder in place of its copy (``replace_student_encoder``).
+    Returns the record (per-joint median errors before and after, validation means before and after)."""
+    ck = torch.load(_resolve(checkpoint), map_location="cpu", weights_only=False)
+    cfg = EncoderConfig(**ck["config"])
+    net = EncoderNet(cfg.hidden, cfg.layers)
+    net.load_state_dict(ck["model"])
+    lib = MotionLibrary.load(_resolve(library))
+    train, val, _ = split_names(lib, Path(split_file), cfg.val_fraction)
+    data = build_windows(lib, train, windows, cfg.window, seed, desc="refit windows")
+    vdata = build_windows(lib, val, cfg.val_windows, cfg.window, seed + 1000, desc="validation windows")
+    before = rotation_metrics(net, vdata)
+    res = refit_local_head(net, data, ridge=ridge, val=vdata)
+    after = rotation_metrics(net, vdata)
+    record = {"what": "local-rotation head re-fitted (ridge least squares on the frozen F_t); F_t, root outputs unchanged",
+              "library": str(library), "windows": windows, "seed": seed, "ridge": ridge, "frames": res["frames"],
+              "val_before": before, "val_after": after,
+              "joint_median_deg_before": {b: round(float(v), 2) for b, v in zip(sk.JOINT_BODIES, res["before_deg"])},
+              "joint_median_deg_after": {b: round(float(v), 2) for b, v in zip(sk.JOINT_BODIES, res["after_deg"])}}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    src_onnx = _resolve(checkpoint).parent / "encoder.onnx"
+    old_bytes = src_onnx.read_bytes() if src_onnx.is_file() else None  # out may be the checkpoint's own bundle
+    tmp = out / "checkpoint.refit.tmp"
+    torch.save({"model": net.state_dict(), "opt": None, "step": ck["step"], "config": ck["config"],
+                "val_names": ck.get("val_names", [])}, tmp)
+    export_bundle(tmp, out, metrics=after, extra={"refit": record})
+    tmp.unlink()
+    probe = vdata["x"][:4]
+    if old_bytes is not None:  # the refit must leave what a student reads as it was
+        prev = out / "encoder.before_refit.tmp"
+        prev.write_bytes(old_bytes)
+        try:
+            bad = {k: v for k, v in outputs_equal(prev, out / "encoder.onnx", probe).items() if v != 0.0}
+        finally:
+            prev.unlink()
+        if bad:
+            raise RuntimeError(f"refit changed outputs a student reads: {bad}")
+    for s in students:
+        replace_student_encoder(s, out / "encoder.onnx", probe, record)
+    return record
 
 
 def _resolve(p: str | Path) -> Path:
@@ -327,7 +466,7 @@ only, with attribution to Bandai Namco Research Inc. The code that produced them
 """
 
 
-def export_bundle(trainer_or_ckpt, out: str | Path, metrics: dict | None = None) -> Path:
+def export_bundle(trainer_or_ckpt, out: str | Path, metrics: dict | None = None, extra: dict | None = None) -> Path:
     """policies/encoder/: encoder.onnx + manifest.json + LICENSE.md + a small resumable checkpoint.pt."""
     from physhmr.policies.bundle import write_manifest
 
@@ -352,7 +491,7 @@ def export_bundle(trainer_or_ckpt, out: str | Path, metrics: dict | None = None)
                                       "feature_dim": obs_spec.FEATURE_DIM, "outputs": list(OUTPUT_NAMES)},
                           "training": {"steps": step, "config": dataclasses.asdict(cfg)},
                           "data": {"name": "Bandai-Namco Research Motion dataset (retargeted)", "licence": "CC BY-NC 4.0"},
-                          "metrics": metrics or {}})
+                          "metrics": metrics or {}, **(extra or {})})
     return out
 
 

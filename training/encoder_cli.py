@@ -47,6 +47,23 @@ def _export(args) -> int:
     return 0
 
 
+def _refit(args) -> int:
+    from .encoder import refit_bundle
+
+    split = Path(args.split_file) if args.split_file else _shared() / "mocap/bandai-namco/test_split.txt"
+    if not split.is_file():
+        raise SystemExit(f"encoder refit-local: test split file not found: {split} (set PHYSHMR_SHARED or --split-file)")
+    rec = refit_bundle(args.checkpoint, args.out, args.library, split, windows=args.windows, seed=args.seed,
+                       ridge=args.ridge, students=args.student)
+    b, a = rec["joint_median_deg_before"], rec["joint_median_deg_after"]
+    print("joint          median error (deg) before -> after")
+    for j in b:
+        print(f"  {j:12s} {b[j]:6.1f} -> {a[j]:6.1f}")
+    print(f"validation: {json.dumps(rec['val_before'])} -> {json.dumps(rec['val_after'])}")
+    print(f"exported {args.out}" + (f"; encoder replaced in {', '.join(args.student)}" if args.student else ""))
+    return 0
+
+
 def _noise(args) -> int:
     import numpy as np
 
@@ -121,6 +138,18 @@ def register(sub) -> None:
     x.add_argument("--out", default="policies/encoder")
     x.add_argument("--png", default="docs/figures/encoder_training.png", help="training-curve PNG ('' for none)")
     x.set_defaults(func=_export)
+    r = es.add_parser("refit-local", help="re-fit the joint-rotation head to the current motion library "
+                                          "(F_t and the root outputs bit for bit unchanged)")
+    r.add_argument("--checkpoint", default="policies/encoder/checkpoint.pt")
+    r.add_argument("--out", default="policies/encoder")
+    r.add_argument("--library", default="data/bandai_lib.npz")
+    r.add_argument("--split-file", default=None)
+    r.add_argument("--windows", type=int, default=3000, help="synthetic training windows to fit on")
+    r.add_argument("--seed", type=int, default=24)
+    r.add_argument("--ridge", type=float, default=1e-3)
+    r.add_argument("--student", action="append", default=[], metavar="BUNDLE",
+                   help="student bundle whose encoder copy is replaced (refused unless what it reads is unchanged)")
+    r.set_defaults(func=_refit)
     n = es.add_parser("noise-model", help="measure BlazePose on real video, fit the noise model, plot real vs synthetic")
     n.add_argument("--video", default=None)
     n.add_argument("--stills", nargs="*", default=None)
