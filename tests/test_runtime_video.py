@@ -127,3 +127,36 @@ def test_kin_view_copy_is_an_exact_view_of_the_live_avatar(tmp_path):
         video_modes(tmp_path / "none.mp4", tmp_path / "o", ["kinematic", "v2a@foo"])
     with pytest.raises(ValueError, match="a live mode must come first"):
         video_modes(tmp_path / "none.mp4", tmp_path / "o", ["v2a@kin-view"])
+
+
+@pytest.mark.skipif(not TENNIS.is_file(), reason=f"shared data absent: {TENNIS} (set PHYSHMR_SHARED)")
+def test_video_modes_use_the_fov_guess_given(tmp_path):
+    """``bench quality --video-modes --hfov H`` runs the pipeline with that guess (it was the default's, 60
+    degrees, whatever was asked, until session 24)."""
+    pytest.importorskip("physhmr.runtime.kin", reason="needs the kinematic estimator (issue 5)")
+    from physhmr.runtime.recording import load_recording
+    from physhmr.training.bench_policies import video_modes
+    for h in (40.0, 60.0):
+        video_modes(TENNIS, tmp_path / f"h{h:g}", ["kinematic", "track"], max_frames=66, hfov_deg=h)
+        rec = load_recording(tmp_path / f"h{h:g}" / "track.npz").data
+        K, w = rec["camera_K"][0], rec["image_size"][0][0]
+        assert np.isclose(K[0, 0], (w / 2) / np.tan(np.radians(h) / 2)), (h, K[0, 0])
+
+
+def test_video_modes_table_per_fov_and_over_them():
+    from physhmr.training.bench_quality import parse_hfovs, video_modes_table
+    assert parse_hfovs("50, 60,70") == [50.0, 60.0, 70.0] and parse_hfovs(60.0) == [60.0]
+    for bad in ("", "abc", "0", "200"):
+        with pytest.raises(SystemExit, match="--hfov"):
+            parse_hfovs(bad)
+    row = dict(ticks=10, resets_scored=0, fs=1.0, hv=2.0, penetration=0.0, jitter=3.0)
+    runs = {50.0: [{**row, "mode": "kinematic", "resets": 0, "reprojection_px": 10.0},
+                   {**row, "mode": "v2a", "resets": 4, "reprojection_px": 30.0}],
+            60.0: [{**row, "mode": "kinematic", "resets": 0, "reprojection_px": 20.0},
+                   {**row, "mode": "v2a", "resets": 8, "reprojection_px": 20.0}]}
+    md = video_modes_table("clip.mp4", runs)
+    assert "| v2a | 50.0 | 10 | 4 | 0 | 30.0 |" in md and "| 3.00 |" in md and "| 1.00 |" in md  # x_kin per run
+    assert "| v2a | 6.0 ± 2.0 (4.0-8.0) |" in md  # resets over the guesses
+    assert "2.00 ± 1.00 (1.00-3.00)" in md  # x_kin over the guesses
+    one = video_modes_table("clip.mp4", {60.0: runs[60.0]})
+    assert "Over the" not in one

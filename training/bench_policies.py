@@ -354,7 +354,8 @@ def kin_view_recording(live, path: str | Path) -> Path:
 def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: str | Path | None = None,
                 student: str | Path | None = None, max_frames: int = 0,
                 reset_velocity: float | None = None, reset_balance_speed: float | None = None,
-                start_velocity: float | None = None, fall_head_drop: float | None = None) -> list[dict]:
+                start_velocity: float | None = None, fall_head_drop: float | None = None,
+                hfov_deg: float | None = None) -> list[dict]:
     """``video`` through the whole runtime once per mode (BlazePose runs once: the first mode's recording
     is replayed for the others); per mode the fall resets and :func:`recording_metrics` on the same ticks:
     those on which the first (live) run had its camera model.  A replay knows the camera from its first
@@ -389,6 +390,8 @@ def video_modes(video: str | Path, out: str | Path, modes: list[str], teacher: s
             cfg.start_velocity = start_velocity
         if fall_head_drop is not None:
             cfg.fall_head_drop = fall_head_drop
+        if hfov_deg is not None:
+            cfg.hfov_deg = hfov_deg
         if view and kin_view is None:
             kin_view = kin_view_recording(live, out / f"input@{KIN_VIEW}.npz")
         src = open_source(str(kin_view if view else (first or video)), cfg)

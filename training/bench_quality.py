@@ -380,6 +380,61 @@ def _shared() -> Path:
     return Path(os.environ.get("PHYSHMR_SHARED", str(REPO_ROOT.parent / "shared")))
 
 
+def parse_hfovs(text: str | float) -> list[float]:
+    """``--hfov``: one horizontal FOV guess (degrees) or a comma list of them, each in (1, 179)."""
+    vals = []
+    for part in str(text).split(","):
+        if not part.strip():
+            continue
+        try:
+            v = float(part)
+        except ValueError:
+            raise SystemExit(f"--hfov {text!r}: {part!r} is not a number of degrees") from None
+        if not 1.0 < v < 179.0:
+            raise SystemExit(f"--hfov {text!r}: {v:g} is outside (1, 179) degrees")
+        vals.append(v)
+    if not vals:
+        raise SystemExit(f"--hfov {text!r}: no field of view given")
+    return vals
+
+
+VIDEO_COLS = ("ticks", "resets", "resets_scored", "reprojection_px", "fs", "hv", "penetration", "jitter")
+
+
+def video_modes_table(name: str, runs: dict[float, list[dict]]) -> str:
+    """``video_modes`` rows per FOV guess as markdown: each mode's row (with its reprojection as a multiple of
+    the kinematic mode's on the same run, when that ran) and, for several guesses, per mode the mean and
+    spread over them -- one run of a chaotic system is one draw (session 24: v2a's fall resets on tennis.mp4
+    were 7-12 over guesses 50-70 degrees)."""
+    lines = [f"# {name} through the whole pipeline, per mode (no ground truth)", "",
+             "Every mode scored on the same ticks: those with the live run's camera model (`ticks`); "
+             "`resets`: the whole run's fall resets, `resets_scored`: those on the scored ticks; "
+             "`x_kin`: reprojection as a multiple of the kinematic mode's.", ""]
+    cols = ("hfov",) + VIDEO_COLS + ("x_kin",)
+    lines += ["| mode | " + " | ".join(cols) + " |", "|" + "---|" * (1 + len(cols))]
+    per_mode: dict[str, list[dict]] = {}
+    for h, rows in runs.items():
+        kin = next((r for r in rows if r["mode"] == "kinematic"), None)
+        for r in rows:
+            r = {**r, "hfov": h, "x_kin": r["reprojection_px"] / kin["reprojection_px"]
+                 if kin and kin["reprojection_px"] > 0 else math.nan}
+            per_mode.setdefault(r["mode"], []).append(r)
+            lines.append("| " + r["mode"] + " | " + " | ".join(
+                f"{r[c]:.2f}" if c == "x_kin" else (f"{r[c]:.1f}" if isinstance(r[c], float) else str(r[c]))
+                for c in cols) + " |")
+    if len(runs) > 1:
+        lines += ["", f"Over the {len(runs)} FOV guesses ({', '.join(f'{h:g}' for h in runs)} degrees): mean ± std "
+                  "(min-max).", "", "| mode | resets | resets_scored | reprojection_px | x_kin | fs | hv |",
+                  "|---|---|---|---|---|---|---|"]
+        for m, rs in per_mode.items():
+            def agg(c, fmt="{:.1f}"):
+                v = np.array([r[c] for r in rs], float)
+                return f"{fmt.format(np.nanmean(v))} ± {fmt.format(np.nanstd(v))} ({fmt.format(np.nanmin(v))}-{fmt.format(np.nanmax(v))})"
+            lines.append(f"| {m} | {agg('resets')} | {agg('resets_scored')} | {agg('reprojection_px')} | "
+                         f"{agg('x_kin', '{:.2f}')} | {agg('fs')} | {agg('hv')} |")
+    return "\n".join(lines) + "\n"
+
+
 def _run_cli(args) -> int:
     from physhmr.runtime.kin import KinConfig, default_config
     from physhmr.runtime.pipeline import PipelineConfig
@@ -414,24 +469,25 @@ def _run_cli(args) -> int:
         video = Path(args.video)
         if not video.is_file():
             raise SystemExit(f"video not found: {video}")
-        rows = video_modes(video, out, [m for m in args.video_modes.split(",") if m], args.teacher, args.student,
-                           reset_velocity=args.reset_velocity, reset_balance_speed=args.reset_balance_speed,
-                           start_velocity=args.start_velocity, fall_head_drop=args.fall_head_drop)
-        cols = ["ticks", "resets", "resets_scored", "reprojection_px", "fs", "hv", "penetration", "jitter"]
-        lines = [f"# {video.name} through the whole pipeline, per mode (no ground truth)", "",
-                 "Every mode scored on the same ticks: those with the live run's camera model (`ticks`); "
-                 "`resets`: the whole run's fall resets, `resets_scored`: those on the scored ticks.", "",
-                 "| mode | " + " | ".join(cols) + " |", "|" + "---|" * (1 + len(cols))]
-        lines += ["| " + r["mode"] + " | " + " | ".join(f"{r[c]:.1f}" if isinstance(r[c], float) else str(r[c])
-                                                      for c in cols) + " |" for r in rows]
-        (out / "table.md").write_text("\n".join(lines) + "\n")
+        hfovs = parse_hfovs(args.hfov)
+        runs = {}
+        for h in hfovs:  # one FOV: the run itself; several: the same runs under each guess (the falls are chaotic)
+            runs[h] = video_modes(video, out if len(hfovs) == 1 else out / f"hfov{h:g}",
+                                  [m for m in args.video_modes.split(",") if m], args.teacher, args.student,
+                                  reset_velocity=args.reset_velocity, reset_balance_speed=args.reset_balance_speed,
+                                  start_velocity=args.start_velocity, fall_head_drop=args.fall_head_drop,
+                                  hfov_deg=h)
+        (out / "table.md").write_text(video_modes_table(video.name, runs))
         print((out / "table.md").read_text())
         return 0
     if args.video:
         video = Path(args.video)
         if not video.is_file():
             raise SystemExit(f"video not found: {video}")
-        res = run_video(video, out, ctx, hfov=args.hfov, use_encoder=args.video_encoder and ctx.encoder_path is not None)
+        hfovs = parse_hfovs(args.hfov)
+        if len(hfovs) > 1:
+            raise SystemExit("--hfov: several guesses are for --video-modes (the whole pipeline)")
+        res = run_video(video, out, ctx, hfov=hfovs[0], use_encoder=args.video_encoder and ctx.encoder_path is not None)
         print((out / "table.md").read_text())
         return 0
     methods = [m for m in args.methods.split(",") if m]
@@ -726,7 +782,8 @@ def register(sub) -> None:
                    "(e.g. kinematic,track,v2a): fall resets, FS/HV/penetration, reprojection of the avatar's sites; "
                    "MODE@kin-view (after the live first mode): MODE on an exact view of the live run's own avatar "
                    "(in kinematic mode Kin's reconstruction) -- the motion without the detector's errors")
-    q.add_argument("--hfov", type=float, default=60.0, help="real-video mode: guessed horizontal FOV")
+    q.add_argument("--hfov", default="60", help="real-video mode: guessed horizontal FOV (degrees); with "
+                   "--video-modes a comma list runs every mode under each guess and adds their mean and spread")
     q.add_argument("--reset-balance-speed", type=float, default=None,
                    help="physics rows: resets while Kin's root is slower than this (m/s) are tipped over the feet "
                         "(default: the runtime's, PipelineConfig.reset_balance_speed; 0: never, 100: always)")
