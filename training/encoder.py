@@ -291,9 +291,9 @@ def refit_local_head(net: EncoderNet, data: dict[str, np.ndarray], ridge: float 
                      val: dict[str, np.ndarray] | None = None) -> dict:
     """Re-fit the local-rotation rows of ``net``'s output head (in place) to ``data``'s targets by ridge
     least squares on the frozen network's features F_t -- the head is linear in F_t and the training loss
-    is the 6-D squared error, so this is that loss's exact minimiser over those rows.  Every other output
-    (F_t, τ̄_{t+1}, the root orientation, the state) is left bit for bit as it was, so a policy trained on
-    them sees the same inputs; only Kin's joint rotations change.  Used when the motion library's joint
+    is the 6-D squared error, so this is that loss's minimiser over those rows (up to the small ridge).
+    Every other output (F_t, τ̄_{t+1}, the root orientation, the state) is left bit for bit as it was, so a
+    policy trained on them sees the same inputs; only Kin's joint rotations change.  Used when the motion library's joint
     conventions moved after the encoder was trained (session 24: the retargeting's stiff spine).
     ``warm``: the GRU's first frames of each window are left out.  Returns per-joint median errors (deg)
     before and after on ``val`` (default ``data``)."""
