@@ -326,19 +326,23 @@ PRESERVED_OUTPUTS = ("feature", "root_rot_next", "root_rot", "h")
 
 
 def outputs_equal(a: str | Path, b: str | Path, x: np.ndarray, names=PRESERVED_OUTPUTS) -> dict[str, float]:
-    """Largest absolute difference per named output of two encoder ONNX files on inputs ``x`` (B, T, 119)."""
-    import onnxruntime as ort
+    """Largest absolute difference per named output of two encoder ONNX files (``CausalEncoder``, which checks
+    their metadata) on the windows ``x`` (B, T, 119), each run from a zero state."""
+    from physhmr.runtime.encoder import CausalEncoder
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    res = []
-    for path in (a, b):
-        s = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-        hidden = int(s.get_inputs()[1].shape[2])
-        layers = int(s.get_inputs()[1].shape[0]) if isinstance(s.get_inputs()[1].shape[0], int) else 1
-        out = s.run(None, {"x": x.astype(np.float32), "h0": np.zeros((layers, x.shape[0], hidden), np.float32)})
-        res.append(dict(zip(OUTPUT_NAMES, out)))
-    return {n: float(np.abs(res[0][n] - res[1][n]).max()) for n in names}
+    ea, eb = CausalEncoder(a), CausalEncoder(b)
+    worst = dict.fromkeys(names, 0.0)
+    for w in np.asarray(x, np.float32):
+        ra, rb = ea.run_sequence(w), eb.run_sequence(w)
+        for n in names:
+            worst[n] = max(worst[n], float(np.abs(ra[n] - rb[n]).max()))
+    return worst
+
+
+def changed_outputs(a: str | Path, b: str | Path, x: np.ndarray) -> dict[str, float]:
+    """Of ``PRESERVED_OUTPUTS``, those that differ at all between encoders ``a`` and ``b`` on ``x`` (empty: the
+    swap is invisible to a student)."""
+    return {k: v for k, v in outputs_equal(a, b, x).items() if v != 0.0}
 
 
 def replace_student_encoder(student: str | Path, encoder_onnx: str | Path, probe_x: np.ndarray, record: dict) -> Path:
@@ -353,8 +357,7 @@ def replace_student_encoder(student: str | Path, encoder_onnx: str | Path, probe
     folder = Path(student)
     b = load_bundle(folder, kind="student")
     old = b.path("encoder")
-    diff = outputs_equal(old, encoder_onnx, probe_x)
-    bad = {k: v for k, v in diff.items() if v != 0.0}
+    bad = changed_outputs(old, encoder_onnx, probe_x)
     if bad:
         raise ValueError(f"{folder}: the new encoder changes what the student reads ({bad}); re-train the student instead")
     shutil.copyfile(encoder_onnx, old)
@@ -404,7 +407,7 @@ def refit_bundle(checkpoint: str | Path, out: str | Path, library: str | Path, s
         prev = out / "encoder.before_refit.tmp"
         prev.write_bytes(old_bytes)
         try:
-            bad = {k: v for k, v in outputs_equal(prev, out / "encoder.onnx", probe).items() if v != 0.0}
+            bad = changed_outputs(prev, out / "encoder.onnx", probe)
         finally:
             prev.unlink()
         if bad:
