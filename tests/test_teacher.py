@@ -572,3 +572,32 @@ def test_graft_share_max_caps_the_grafted_clips_sampling_share():
     for env in (off, capped):
         env.fail_ema[:] = [0.9, 0.9, 0.0, 0.0, 0.0]  # under the cap: untouched
     np.testing.assert_allclose(capped.clip_weights(), off.clip_weights())
+
+
+def test_content_weight_multiplies_the_sampling_weight_by_content_prefix():
+    """``env.content_weight``: each clip's hard-negative weight is multiplied by the weight of the longest content
+    prefix it matches (1 for none), the draws follow, and a bad weight is refused naming its entry."""
+    import dataclasses
+
+    from physhmr.sim.motion import MotionClip
+    from physhmr.training.imitation_env import content_multipliers
+
+    def clip(name, content):
+        c = standing_wave_clip(T=40, name=name, amp=0.3)
+        return MotionClip.from_hinges(name, c.fps, c.root_pos, c.root_quat, c.hinges, {"content": content})
+
+    b = ReferenceBank.from_clips([clip("a", "walk"), clip("b", "walk-back"), clip("c", "wave"), clip("d", "walk-back")])
+    cfg = _cfg("/tmp/unused")
+    weights = {"walk": 2.0, "walk-back": 5.0}
+    np.testing.assert_allclose(content_multipliers(b, weights), [2.0, 5.0, 1.0, 5.0])
+    plain = ImitationEnv(b, cfg.env, cfg.reward, seed=0)
+    env = ImitationEnv(b, dataclasses.replace(cfg.env, content_weight=weights), cfg.reward, seed=0)
+    for e in (plain, env):
+        e.fail_ema[:] = [0.5, 0.1, 0.3, 0.7]
+    w0, w = plain.clip_weights(), env.clip_weights()
+    np.testing.assert_allclose(w / w[2], w0 / w0[2] * np.array([2.0, 5.0, 1.0, 5.0]))
+    drawn, _ = env._sample(20000)
+    np.testing.assert_allclose(np.bincount(drawn, minlength=4) / 20000, w, atol=0.015)
+    for bad in (0.0, -1.0, float("nan"), "3"):
+        with pytest.raises(ValueError, match="env.content_weight.walk-back"):
+            content_multipliers(b, {"walk-back": bad})

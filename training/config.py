@@ -54,6 +54,11 @@ class EnvConfig:
     (their hard-negative weights scaled down together).  Measured (session 21): uncapped, 200 grafted walks that
     fail often took 58 % of the student's episodes, the gestures' share fell 34 → 16 % and their falls rose
     (runs with a fall 21 → 37 %)."""
+    content_weight: dict[str, float] = field(default_factory=dict)
+    """Sampling-weight multipliers by content-name prefix (TOML ``content_weight = { "walk-back" = 3.0 }``), on top
+    of the hard-negative weights and before the graft cap; a clip matching several prefixes takes the longest
+    one's.  Session 25: the student fell in 85 % of the harness's runs on the train split's own backward walks
+    (its teacher from the same moving starts: 33 %), the clips hard-negative mining already drew most."""
     curriculum: list[list[str]] = field(default_factory=lambda: [
         ["walk"],
         ["bow", "bye", "byebye", "guide", "respond", "call", "wave", "raise-up"],

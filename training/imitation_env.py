@@ -18,6 +18,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 
 from physhmr.sim import skeleton as sk
@@ -76,6 +78,17 @@ def reference_velocities(bank: ReferenceBank, g: np.ndarray, share) -> dict[str,
             "hinge_vel": u * bank.dof_vel[g]}
 
 
+def content_multipliers(bank: ReferenceBank, weights: dict[str, float]) -> np.ndarray:
+    """Per clip of ``bank``: the multiplier of the longest prefix in ``weights`` its content starts with (1 if
+    none).  ValueError naming the entry for a weight that is not a finite number > 0."""
+    mult = np.ones(bank.num_clips)
+    for prefix, v in sorted(dict(weights).items(), key=lambda kv: len(kv[0])):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise ValueError(f"env.content_weight.{prefix}: expected a finite number > 0, got {v!r}")
+        mult[bank.clip_ids_with_prefixes([str(prefix)])] = float(v)
+    return mult
+
+
 class ImitationEnv:
     def __init__(self, bank: ReferenceBank, cfg: EnvConfig, reward: RewardConfig, seed: int = 0,
                  clip_ids: np.ndarray | None = None):
@@ -113,6 +126,8 @@ class ImitationEnv:
         self.track_fail_ema = np.full(bank.num_clips, 0.5)
         """Per clip: the same EMA over the tracking episodes only (not begun at rest): the curriculum's gate
         (:meth:`uniform_success`)."""
+        self.content_mult = content_multipliers(bank, cfg.content_weight)
+        """Per clip: the sampling-weight multiplier of ``env.content_weight``."""
         self.set_active_clips(np.arange(bank.num_clips) if clip_ids is None else clip_ids)
         self.scale = cfg.action_scale * sk.ACTION_SCALE
 
@@ -134,6 +149,7 @@ class ImitationEnv:
             w = self.fail_ema[self.active] + self.cfg.hard_negative_floor
         else:
             w = np.ones(len(self.active))
+        w = w * self.content_mult[self.active]
         cap = self.cfg.graft_share_max
         if cap > 0:
             g = self.bank.grafted[self.active]
