@@ -601,3 +601,5 @@ def test_content_weight_multiplies_the_sampling_weight_by_content_prefix():
     for bad in (0.0, -1.0, float("nan"), "3"):
         with pytest.raises(ValueError, match="env.content_weight.walk-back"):
             content_multipliers(b, {"walk-back": bad})
+    with pytest.raises(ValueError, match="env.content_weight: expected a table"):
+        content_multipliers(b, 3.0)

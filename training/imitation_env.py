@@ -16,9 +16,8 @@ Env contract (shapes for N = ``num_envs``):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -80,9 +79,12 @@ def reference_velocities(bank: ReferenceBank, g: np.ndarray, share) -> dict[str,
 
 def content_multipliers(bank: ReferenceBank, weights: dict[str, float]) -> np.ndarray:
     """Per clip of ``bank``: the multiplier of the longest prefix in ``weights`` its content starts with (1 if
-    none).  ValueError naming the entry for a weight that is not a finite number > 0."""
+    none).  ValueError naming the entry for a weight that is not a finite number > 0, or for a value that is not a
+    table (TOML lets ``content_weight = 3`` through the config merge)."""
+    if not isinstance(weights, dict):
+        raise ValueError(f"env.content_weight: expected a table of content prefix = weight, got {weights!r}")
     mult = np.ones(bank.num_clips)
-    for prefix, v in sorted(dict(weights).items(), key=lambda kv: len(kv[0])):
+    for prefix, v in sorted(weights.items(), key=lambda kv: len(kv[0])):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
             raise ValueError(f"env.content_weight.{prefix}: expected a finite number > 0, got {v!r}")
         mult[bank.clip_ids_with_prefixes([str(prefix)])] = float(v)
