@@ -240,6 +240,36 @@ def test_stream_sources_cover_every_module_the_stream_code_imports():
     assert rel and not rel - set(STREAM_SOURCES), sorted(rel - set(STREAM_SOURCES))
 
 
+@needs_encoder
+def test_prebuild_streams_fills_the_runs_disk_cache_in_parallel_and_the_run_reads_them(tmp_path):
+    from physhmr.runtime.encoder import CausalEncoder
+    from physhmr.sim.motion import MotionLibrary
+    from physhmr.training.student import make_stream_cache, prebuild_streams
+    from physhmr.training.student_streams import build_stream_obs
+
+    lib = MotionLibrary([procedural.walk(1.5), procedural.wave(1.5)]).save(tmp_path / "lib.npz")
+    cfg = tiny_cfg(tmp_path, tmp_path / "unused.pt", stream_delay_ticks=[1, 2], runtime_reset=0.2)
+    cfg.run.library = str(lib)
+    r = prebuild_streams(cfg, workers=2, chunk=1, progress=False)
+    assert r == {"streams": 4, "built": 4, "on_disk": 0, "clips": 2, "folder": str(tmp_path / "stream_cache")}
+    enc = CausalEncoder(ENCODER)
+    loaded = MotionLibrary.load(lib)
+    cache = make_stream_cache(cfg, list(loaded), enc)  # what StudentRunner builds: the same fingerprint
+    for c in range(2):
+        for k in range(2):
+            so = cache.get(c, k)
+            ref = build_stream_obs(list(loaded)[c], (k, cfg.student.stream_seed), enc, noise=cache.noise, kin_pose=True)
+            assert so.delay == ref.delay and so.delay in (1, 2)
+            np.testing.assert_array_equal(so.feature, ref.feature)
+            np.testing.assert_array_equal(so.kin_pose[2], ref.kin_pose[2])
+    assert cache.built == 0 and cache.disk.hits == 4
+    again = prebuild_streams(cfg, workers=1, progress=False)  # nothing left to build
+    assert again["built"] == 0 and again["on_disk"] == 4
+    cfg.student.stream_cache = ""
+    with pytest.raises(ValueError, match="student.stream_cache is empty"):
+        prebuild_streams(cfg, progress=False)
+
+
 def test_stream_cache_setting_names_a_folder_beside_the_run():
     from physhmr.training.student import _stream_cache_dir
 
@@ -608,7 +638,7 @@ def test_student_config_rejects_unknown_fields():
 
 @pytest.mark.parametrize("path", sorted((REPO / "configs" / "student_ablations").glob("*.toml"))
                          + [REPO / "configs" / "student.toml", REPO / "configs" / "student_causal.toml",
-                            REPO / "configs" / "student_runtime_start.toml"],
+                            REPO / "configs" / "student_runtime_start.toml", REPO / "configs" / "student_graft_causal.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -618,6 +648,12 @@ def test_student_configs_load(path):
         assert cfg.student.teacher_causal and list(cfg.student.stream_delay_ticks) == [1, 2]
         assert cfg.student.teacher_checkpoint == "policies/teacher_causal/checkpoint.pt"
         assert cfg.run.out_dir == "runs/student_causal"
+    if path.stem == "student_graft_causal":  # the causal graft teacher, streams at the runtime's delay, its own folder
+        assert cfg.student.teacher_causal and list(cfg.student.stream_delay_ticks) == [1, 2]
+        assert cfg.run.graft_arms == 200 and cfg.run.out_dir == "runs/student_graft_causal"
+        assert cfg.student.runtime_reset > 0  # its streams carry Kin's poses
+        for ck in (cfg.student.teacher_checkpoint, cfg.run.seed_checkpoint):
+            assert (REPO / ck).is_file(), ck
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0

@@ -141,6 +141,16 @@ def _train_student(args) -> int:
     return 0
 
 
+def _train_streams(args) -> int:
+    from .config import StudentConfig, load_config
+    from .student import prebuild_streams
+    cfg = load_config(args.config, _overrides(args.set), cls=StudentConfig)
+    r = prebuild_streams(cfg, workers=args.workers)
+    print(f"{r['streams']} streams of {r['clips']} clips: {r['built']} built, {r['on_disk']} already on disk "
+          f"({r['folder']})")
+    return 0
+
+
 def _export_student(args) -> int:
     from .student import export_from_checkpoint
     folder = export_from_checkpoint(Path(args.run) / "checkpoint.pt", args.out,
@@ -172,6 +182,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON", help="override a config field")
     t.add_argument("--export", default=None, metavar="DIR", help="export the bundle here when done (e.g. policies/default)")
     t.set_defaults(func=_train_student)
+
+    t = ts.add_parser("streams", help="build a student config's training streams into its disk cache, in parallel")
+    t.add_argument("--config", default=None, help="TOML config (e.g. configs/student.toml)")
+    t.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=JSON", help="override a config field")
+    t.add_argument("--workers", type=int, default=2, help="processes (default 2)")
+    t.set_defaults(func=_train_streams)
 
     from physhmr.runtime.cli import command_group
     es = command_group(sub, "export", "export trained policies as bundles, runs as BVH / SMPL")

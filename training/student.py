@@ -102,6 +102,66 @@ def _stream_cache_dir(setting: str, out_dir: str) -> Path | None:
     return resolve(setting)
 
 
+def make_stream_cache(cfg: StudentConfig, clips, encoder, max_streams: int | None = None):
+    """The run's ``StreamCache`` (its noise, seed, extra outputs and disk folder from ``cfg.student``)."""
+    from .student_streams import StreamCache
+
+    return StreamCache(clips, encoder, cfg.student.streams_per_clip, noise=_stream_noise(cfg.student.stream_delay_ticks),
+                       max_streams=cfg.student.max_streams if max_streams is None else max_streams,
+                       seed=cfg.student.stream_seed, root_estimate=cfg.student.guidance == "root3d",
+                       kin_pose=cfg.student.runtime_reset > 0,
+                       disk=_stream_cache_dir(cfg.student.stream_cache, cfg.run.out_dir))
+
+
+_PREBUILD: dict = {}
+
+
+def _prebuild_init(cfg: StudentConfig) -> None:
+    from physhmr.runtime.encoder import CausalEncoder
+
+    clips, _ = load_training_clips(cfg)
+    _PREBUILD["cache"] = make_stream_cache(cfg, clips, CausalEncoder(resolve(cfg.student.encoder)), max_streams=1)
+
+
+def _prebuild_chunk(pairs: list) -> tuple[int, int]:
+    cache = _PREBUILD["cache"]
+    b0, h0 = cache.built, cache.disk.hits
+    for clip, k in pairs:
+        cache.get(clip, k)
+    return cache.built - b0, cache.disk.hits - h0
+
+
+def prebuild_streams(cfg: StudentConfig, workers: int = 2, chunk: int = 8, progress: bool = True) -> dict:
+    """Build every training stream of ``cfg`` (its clips x ``student.streams_per_clip``) into the run's disk
+    cache (``student.stream_cache``) with ``workers`` processes, so the run reads them instead of building
+    them one by one at its start (one process, ~0.3-1 s a stream with Kin's poses).  Streams already on disk
+    are read, not rebuilt.  Returns the counts and the cache folder."""
+    import multiprocessing as mp
+
+    if not cfg.student.stream_cache:
+        raise ValueError("student.stream_cache is empty: there is no disk cache to build the streams into")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    clips, _ = load_training_clips(cfg)
+    pairs = [(c, k) for c in range(len(clips)) for k in range(cfg.student.streams_per_clip)]
+    chunks = [pairs[i:i + chunk] for i in range(0, len(pairs), chunk)]
+    built = hits = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=len(pairs), desc="streams", unit="stream")
+    with mp.get_context("spawn").Pool(workers, initializer=_prebuild_init, initargs=(cfg,)) as pool:
+        for (b, h), ch in zip(pool.imap(_prebuild_chunk, chunks), chunks):
+            built, hits = built + b, hits + h
+            if bar is not None:
+                bar.update(len(ch))
+                bar.set_postfix(built=built, on_disk=hits)
+    if bar is not None:
+        bar.close()
+    folder = _stream_cache_dir(cfg.student.stream_cache, cfg.run.out_dir)
+    return {"streams": len(pairs), "built": built, "on_disk": hits, "clips": len(clips), "folder": str(folder)}
+
+
 class StudentRunner(RunnerBase):
     progress_keys = {"ph": "phase", "β": "beta", "R": "reward/total", "len": "episode/length",
                      "dist": "distill/rmse_rad", "sps": "steps_per_s"}
@@ -112,7 +172,6 @@ class StudentRunner(RunnerBase):
 
         from .amp import AMP
         from .noise_model import NoiseModel
-        from .student_streams import StreamCache
         from .synthetic import Noise
 
         self._setup_base(cfg, quiet, cfg.ppo.torch_threads)
@@ -127,12 +186,7 @@ class StudentRunner(RunnerBase):
         enc_dir = resolve(cfg.student.encoder)
         self.encoder = encoder or CausalEncoder(enc_dir)
         self.encoder_dir = enc_dir
-        self.streams = StreamCache(self.clips, self.encoder, cfg.student.streams_per_clip,
-                                   noise=_stream_noise(cfg.student.stream_delay_ticks),
-                                   max_streams=cfg.student.max_streams,
-                                   seed=cfg.student.stream_seed, root_estimate=cfg.student.guidance == "root3d",
-                                   kin_pose=cfg.student.runtime_reset > 0,
-                                   disk=_stream_cache_dir(cfg.student.stream_cache, cfg.run.out_dir))
+        self.streams = make_stream_cache(cfg, self.clips, self.encoder)
         self.env = StudentEnv(self.bank, cfg.env, cfg.reward, cfg.student, cfg.weights, self.teacher, self.streams,
                               seed=cfg.run.seed)
         n = cfg.env.num_envs
