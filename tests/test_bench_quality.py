@@ -302,3 +302,28 @@ def test_styles_split_runs_into_trained_and_unseen_styles(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "unseen in training: odd" in out and "| unseen styles | v2a | 2 | 2 | 100.0 | 0.0 | 200.0 | 2.00 |" in out
     assert (tmp_path / "styles.csv").read_text().startswith("group,method,runs")
+
+
+def test_delay_ticks_change_only_the_streams_delay_and_a_later_view_costs_kin_accuracy():
+    """`bench quality --delay-ticks`: the same cameras and detector noise at another observation delay (the
+    delay is the stream's last draw), so runs pair across delays; a causal consumer gets no negative delay."""
+    from physhmr.training.synthetic import delayed_noise, make_stream
+
+    clip = procedural.walk(90 / 30.0).slice(0, 90)
+    a, b = (make_stream(clip, np.random.default_rng(3), noise=delayed_noise(d)) for d in ((0, 0), (4, 4)))
+    assert (a.delay, b.delay) == (0, 4)
+    np.testing.assert_array_equal(a.landmarks_px, b.landmarks_px)
+    np.testing.assert_array_equal(a.received, b.received)
+    ctx = B.Context(30.0, None, None)
+    err = {}
+    for d in (0, 4):
+        rows, _ = B.run_synthetic([("walk", clip)], ["kin-ik"], ctx, camera_seed=7, noise=delayed_noise((d, d)))
+        err[d] = next(r for r in rows if r["method"] == "kin-ik")["mpjpe"]
+    assert err[4] > err[0] + 5.0, err  # 4 ticks late on a walk: the pose shown is the one of 0.13 s before
+    with pytest.raises(ValueError, match=r"--delay-ticks \['-1', '-1'\]: expected \[lo, hi\] with 0 <= lo"):
+        delayed_noise(["-1", "-1"], "--delay-ticks", lo_min=0)
+    with pytest.raises(ValueError, match="expected two integers"):
+        delayed_noise(["x"], "--delay-ticks")
+    from physhmr.runtime.cli import build_parser
+
+    assert build_parser().parse_args(["bench", "quality", "--delay-ticks", "0,0"]).delay_ticks == "0,0"

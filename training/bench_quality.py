@@ -464,6 +464,9 @@ def _run_cli(args) -> int:
         raise SystemExit(f"--placement {args.placement}: a real video has no true state to place the avatar in")
     if args.video and args.exact_keypoints:
         raise SystemExit("--exact-keypoints: a real video's keypoints are the detector's")
+    if args.delay_ticks is not None and (args.video or args.exact_keypoints):
+        raise SystemExit("--delay-ticks: synthetic streams with the detector's noise only (not with --video or "
+                         "--exact-keypoints)")
     if args.video and args.video_modes:
         from .bench_policies import video_modes
         video = Path(args.video)
@@ -520,6 +523,12 @@ def _run_cli(args) -> int:
     if args.exact_keypoints:
         from .synthetic import Noise
         noise = Noise(enabled=False)
+    elif args.delay_ticks is not None:
+        from .synthetic import delayed_noise
+        try:
+            noise = delayed_noise(args.delay_ticks.split(","), "--delay-ticks", lo_min=0)  # the runtime is causal
+        except ValueError as exc:
+            raise SystemExit(str(exc))
     rows, ms = run_synthetic(clips, methods, ctx, seeds, noise=noise)
     summary = summarise(rows)
     subset = f" ({','.join(contents)})" if contents else ""
@@ -528,6 +537,8 @@ def _run_cli(args) -> int:
         what += "; physics rows placed in the clip's TRUE state (a diagnostic, not the runtime)"
     if args.exact_keypoints:
         what += "; EXACT keypoints (no detector noise, drops or delay: a diagnostic)"
+    elif noise is not None:
+        what += f"; observation delay {noise.delay_ticks[0]}-{noise.delay_ticks[1]} ticks (the runtime's: 1-2)"
     md = write_outputs(summary, rows, out, f"Quality benchmark: test split{subset}, {len(clips)} clips of {args.clip_len} frames, "
                        f"{what}", extra={"ms_per_frame": ms})
     print(md.read_text())
@@ -801,6 +812,10 @@ def register(sub) -> None:
                         "runtime does (default), or in the clip's true state of that tick (a diagnostic)")
     q.add_argument("--exact-keypoints", action="store_true",
                    help="synthetic mode: the detector's keypoints exact (no noise model, drops or delay; a diagnostic)")
+    q.add_argument("--delay-ticks", default=None, metavar="LO,HI",
+                   help="synthetic mode: the streams' observation delay, drawn per stream from [LO, HI] ticks "
+                        "(default the runtime's 1,2; the cameras and detector noise stay those of the seeds, so "
+                        "runs pair across delays; a diagnostic)")
     q.add_argument("--out", default="runs/bench_quality")
     q.set_defaults(func=_run_cli)
     c = bs.add_parser("compare", help="two bench quality runs paired by clip and camera: mean differences +- SE")

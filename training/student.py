@@ -69,13 +69,9 @@ def phase_at(iteration: int, cfg) -> str:
 
 def _stream_noise(delay_ticks) -> "Noise":
     """The training streams' noise: the fitted detector model and ``student.stream_delay_ticks``."""
-    from .noise_model import NoiseModel
-    from .synthetic import Noise
+    from .synthetic import delayed_noise
 
-    lo, hi = (int(x) for x in delay_ticks)
-    if not -3 <= lo <= hi <= 5:
-        raise ValueError(f"student.stream_delay_ticks {list(delay_ticks)}: expected [lo, hi] with -3 <= lo <= hi <= 5")
-    return Noise(model=NoiseModel.load(), delay_ticks=(lo, hi))
+    return delayed_noise(delay_ticks, "student.stream_delay_ticks")
 
 
 def distill_loss(mean: torch.Tensor, teacher_target: torch.Tensor) -> torch.Tensor:

@@ -80,6 +80,21 @@ class Noise:
     """False: exact keypoints (ground-truth-like), for tests and the harness's sanity rows."""
 
 
+def delayed_noise(delay_ticks, what: str = "delay_ticks", lo_min: int = -3) -> Noise:
+    """The fitted detector noise with the observation delay drawn per stream from ``delay_ticks`` = [lo, hi]
+    (ticks; negative: frames ahead of the simulation, a training option; ``lo_min`` 0 where a causal consumer
+    reads the stream).  ``what`` names the setting in the error."""
+    from .noise_model import NoiseModel
+
+    try:
+        lo, hi = (int(x) for x in delay_ticks)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} {delay_ticks!r}: expected two integers [lo, hi]") from None
+    if not lo_min <= lo <= hi <= 5:
+        raise ValueError(f"{what} {list(delay_ticks)}: expected [lo, hi] with {lo_min} <= lo <= hi <= 5")
+    return Noise(model=NoiseModel.load(), delay_ticks=(lo, hi))
+
+
 @dataclass
 class Stream:
     """One synthetic observation stream (T frames of the clip; see the module docstring)."""
