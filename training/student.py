@@ -167,8 +167,6 @@ class StudentRunner(RunnerBase):
         from physhmr.runtime.encoder import CausalEncoder
 
         from .amp import AMP
-        from .noise_model import NoiseModel
-        from .synthetic import Noise
 
         self._setup_base(cfg, quiet, cfg.ppo.torch_threads)
         if self.world > 1:
