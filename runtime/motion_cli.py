@@ -235,6 +235,21 @@ def _graft(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mirror(args: argparse.Namespace) -> int:
+    from physhmr.sim.motion import MotionLibrary, mirror_clip
+
+    lib = MotionLibrary.load(args.library)
+    names = lib.names if not args.contents else [n for n in lib.names if str(lib[n].meta.get("content", "")).startswith(
+        tuple(args.contents.split(",")))]
+    if not names:
+        raise _cli_error(f"{args.library}: no clip's content starts with {args.contents!r}")
+    clips = [mirror_clip(lib[n], name=n if args.keep_names else None) for n in names]
+    out = MotionLibrary(clips).save(args.out)
+    print(f"wrote {out}: the mirror images of {len(clips)} clips"
+          + (" under their own names (a split file of the library selects their mirrors)" if args.keep_names else ""))
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("motion", help="motion clips: BVH import, library, rendering")
     s = p.add_subparsers(dest="motion_command", metavar="MOTION_COMMAND", required=True)
@@ -287,6 +302,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="chance an arm comes mirrored from the donor's other side (run.graft_mirror; default 0)")
     g.add_argument("--with-bases", action="store_true", help="also write the base clips unchanged (a paired control)")
     g.set_defaults(func=_graft)
+
+    m = s.add_parser("mirror", help="a library of clips' mirror images (left and right swapped; what run.mirror adds)")
+    m.add_argument("library")
+    m.add_argument("--out", required=True, help="output library .npz")
+    m.add_argument("--contents", default="", help="comma list of content prefixes to mirror (default: every clip)")
+    m.add_argument("--keep-names", action="store_true",
+                   help="name each mirror as its clip (so the library's split file, e.g. test_split.txt, selects them)")
+    m.set_defaults(func=_mirror)
 
     e = s.add_parser("export-bvh", help="write a clip as BVH of our skeleton")
     e.add_argument("library", help="library .npz or single-clip .npz")

@@ -468,6 +468,50 @@ def graft_arms(base: MotionClip, donor: MotionClip, start: int = 0, name: str | 
     return MotionClip.from_hinges(name or default, base.fps, base.root_pos, base.root_quat, hinges, meta)
 
 
+# every hinge's mirror image: the other side's hinge (the spine's own), about x or z turned the other way
+_MIRROR_ALL = [sk.HINGE_NAMES.index({"L": "R", "R": "L"}[n[0]] + n[1:]) if n[:2] in ("L_", "R_") else i
+               for i, n in enumerate(sk.HINGE_NAMES)]
+_MIRROR_ALL_SIGN = np.array([1.0 if n.endswith("_y") else -1.0 for n in sk.HINGE_NAMES])
+MIRROR_SUFFIX = "~mirror"
+"""What :func:`mirror_clip` appends to a clip's name by default."""
+
+
+def mirror_content(content: str) -> str:
+    """A content label's mirror image: "left" and "right" trade places ("walk-turn-left" -> "walk-turn-right")."""
+    return "-".join({"left": "right", "right": "left"}.get(w, w) for w in str(content).split("-"))
+
+
+def mirror_clip(clip: MotionClip, name: str | None = None) -> MotionClip:
+    """``clip``'s mirror image through the world's x-z plane (the body's sagittal plane when it faces +x): the
+    left side does what the right side did and the other way round, a turn to the left becomes one to the
+    right, the root's y and its rotations about x and z change sign.  The joint limits are symmetric, so the
+    mirror stays inside them; the body is not quite (SMPL's legs differ by ~7 mm), so the root is raised or
+    lowered by the difference of the median lowest foot height, frame by frame the mirror's feet are within a
+    few mm of the floor the original's touched.  ``name`` defaults to the clip's with :data:`MIRROR_SUFFIX`;
+    meta keeps the style, mirrors the content's sides (:func:`mirror_content`) and records ``mirror_of``.  The mirror of the mirror is the clip again."""
+    hinges = np.asarray(clip.hinges, np.float64)[:, _MIRROR_ALL] * _MIRROR_ALL_SIGN
+    root_pos = np.asarray(clip.root_pos, np.float64) * [1.0, -1.0, 1.0]
+    root_quat = np.asarray(clip.root_quat, np.float64) * [1.0, -1.0, 1.0, -1.0]
+    back = "mirror_of" in clip.meta  # a mirror mirrored again: the original, its height shift undone
+    meta = {k: v for k, v in clip.meta.items() if k not in ("mirror_of", "mirror_dz")}
+    if "content" in meta:  # a left-hand wave's mirror is a right-hand wave
+        meta["content"] = mirror_content(meta["content"])
+    if back:
+        root_pos[:, 2] -= float(clip.meta.get("mirror_dz", 0.0))
+        return MotionClip.from_hinges(name or clip.meta["mirror_of"], clip.fps, root_pos, root_quat, hinges, meta)
+    feet = [sk.BODY_INDEX[n] for n in sk.FOOT_BODIES]
+    out = MotionClip.from_hinges(name or clip.name + MIRROR_SUFFIX, clip.fps, root_pos, root_quat, hinges, meta)
+    dz = float(np.median(clip.body_pos[:, feet, 2].min(axis=1)) - np.median(out.body_pos[:, feet, 2].min(axis=1)))
+    root_pos[:, 2] += dz
+    return MotionClip.from_hinges(out.name, clip.fps, root_pos, root_quat, hinges,
+                                  {**meta, "mirror_of": clip.name, "mirror_dz": f"{dz:.6f}"})
+
+
+def mirrored_clips(clips: Sequence[MotionClip]) -> list[MotionClip]:
+    """The mirror image (:func:`mirror_clip`) of each clip, in order (what ``run.mirror`` adds to training)."""
+    return [mirror_clip(c) for c in clips]
+
+
 def grafted_clips(train: Sequence[MotionClip], count: int, bases: Sequence[str], donors: Sequence[str],
                   seed: int, *, sides: bool = False, mirror: float = 0.0) -> list[MotionClip]:
     """``count`` clips of ``sim.motion.graft_arms``: a base whose content starts with one of ``bases``, the arms

@@ -332,3 +332,50 @@ def test_mirrored_and_two_donor_grafts():
 
 def replace_meta(clip, name, content):
     return MotionClip.from_hinges(name, clip.fps, clip.root_pos, clip.root_quat, clip.hinges, {"content": content})
+
+
+def test_mirror_clip_reflects_the_body_turns_the_other_way_and_mirrors_back():
+    """The mirror image of a turning walk: every body is the other side's reflected through the x-z plane (to
+    the model's own ~1 cm left / right asymmetry; the clip itself is tens of cm off it), the turn goes the other
+    way, the content's side is swapped, the joint limits hold, the feet stay on the floor, and mirroring again
+    gives the clip back."""
+    from physhmr.sim import rotations as rot
+    from physhmr.sim.motion import MIRROR_SUFFIX, mirror_clip, mirror_content, mirrored_clips
+    from physhmr.sim.procedural import walk
+
+    base = walk(duration=2.0, speed=1.0)
+    T = base.num_frames
+    yaw = np.linspace(0.0, 0.8, T)  # turning left, 0.8 rad over the clip
+    turn = np.stack([np.cos(yaw / 2), np.zeros(T), np.zeros(T), np.sin(yaw / 2)], axis=1)
+    root_q = rot.quat_mul(turn, base.root_quat)
+    h = base.hinges.copy()
+    h[:, sk.HINGE_NAMES.index("L_Shoulder_x")] = 0.9  # the left arm raised, the right one down
+    c = MotionClip.from_hinges("d_walk-turn-left_calm_001", 30.0, base.root_pos, root_q, h,
+                               {"content": "walk-turn-left", "style": "calm"})
+    m = mirror_clip(c)
+    assert m.name == c.name + MIRROR_SUFFIX and m.meta["mirror_of"] == c.name
+    assert m.meta["content"] == "walk-turn-right" and m.meta["style"] == "calm"
+    assert mirror_content("raise-up-left-hand") == "raise-up-right-hand" and mirror_content("walk-back") == "walk-back"
+    names = list(sk.BODY_NAMES)
+    other = [names.index({"L": "R", "R": "L"}[n[0]] + n[1:]) if n[:2] in ("L_", "R_") else i for i, n in enumerate(names)]
+    reflected = c.body_pos[:, other] * [1.0, -1.0, 1.0]
+    assert np.abs(m.body_pos - reflected).max() < 0.02
+    assert np.abs(c.body_pos - reflected).max() > 0.2
+    lw, rw = names.index("L_Wrist"), names.index("R_Wrist")
+    assert np.abs(c.body_pos[:, lw, 2] - c.body_pos[:, rw, 2]).mean() > 0.1  # the arms at other heights ...
+    assert np.abs(m.body_pos[:, rw, 2] - c.body_pos[:, lw, 2]).max() < 0.02  # ... and the right arm now the left's
+    # the heading turns right: the pelvis's forward axis in the world, its yaw rate the other sign
+    fwd = lambda q: rot.quat_rotate(q, np.tile([1.0, 0.0, 0.0], (len(q), 1)))  # noqa: E731
+    yaw_of = lambda clip: np.unwrap(np.arctan2(fwd(clip.root_quat)[:, 1], fwd(clip.root_quat)[:, 0]))  # noqa: E731
+    assert yaw_of(c)[-1] - yaw_of(c)[0] > 0.7 and yaw_of(m)[-1] - yaw_of(m)[0] < -0.7
+    lim = sk.HINGE_LIMITS
+    inside = lambda x: (x >= lim[:, 0] - 1e-9) & (x <= lim[:, 1] + 1e-9)  # noqa: E731
+    np.testing.assert_array_equal(inside(m.hinges), inside(c.hinges)[:, [sk.HINGE_NAMES.index(
+        ({"L": "R", "R": "L"}[n[0]] + n[1:]) if n[:2] in ("L_", "R_") else n) for n in sk.HINGE_NAMES]])
+    feet = [sk.BODY_INDEX[n] for n in sk.FOOT_BODIES]
+    assert abs(np.median(m.body_pos[:, feet, 2].min(1)) - np.median(c.body_pos[:, feet, 2].min(1))) < 1e-6
+    back = mirror_clip(m)
+    assert back.name == c.name and "mirror_of" not in back.meta and back.meta["content"] == "walk-turn-left"
+    np.testing.assert_allclose(back.hinges, c.hinges, atol=1e-12)
+    np.testing.assert_allclose(back.body_pos, c.body_pos, atol=1e-6)
+    assert [x.name for x in mirrored_clips([c, back])] == [m.name, m.name]

@@ -638,7 +638,8 @@ def test_student_config_rejects_unknown_fields():
 
 @pytest.mark.parametrize("path", sorted((REPO / "configs" / "student_ablations").glob("*.toml"))
                          + [REPO / "configs" / "student.toml", REPO / "configs" / "student_causal.toml",
-                            REPO / "configs" / "student_runtime_start.toml", REPO / "configs" / "student_graft_causal.toml"],
+                            REPO / "configs" / "student_runtime_start.toml", REPO / "configs" / "student_graft_causal.toml",
+                            REPO / "configs" / "student_mirror.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -654,6 +655,11 @@ def test_student_configs_load(path):
         assert cfg.student.runtime_reset > 0  # its streams carry Kin's poses
         for ck in (cfg.student.teacher_checkpoint, cfg.run.seed_checkpoint):
             assert (REPO / ck).is_file(), ck
+    if path.stem == "student_mirror":  # the default's recipe plus the mirror images, its own folder
+        base = load_config(REPO / "configs" / "student_graft.toml", cls=StudentConfig)
+        assert cfg.run.mirror and not base.run.mirror and cfg.run.out_dir == "runs/student_mirror"
+        assert cfg.student.teacher_checkpoint == base.student.teacher_checkpoint and cfg.run.graft_arms == 200
+        assert (REPO / cfg.run.seed_checkpoint).is_file()
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0

@@ -434,6 +434,13 @@ def test_training_clips_exclude_test_split(tmp_path):
     cfg.run.graft_donors = ["kick"]
     with pytest.raises(ValueError, match=r"graft 3 clips: no clips of the donor contents \['kick'\]"):
         load_training_clips(cfg)
+    # run.mirror: the mirror image of each kept train clip (never of a test clip or a graft), grafts unchanged
+    cfg.run.graft_donors = ["wave"]
+    cfg.run.mirror = True
+    mirrored = load_training_clips(cfg)[0]
+    assert [c.name for c in mirrored if "mirror_of" in c.meta] == ["dataset-1_walk_active_001~mirror"]
+    assert [g.name for g in mirrored if "+arms-" in g.name] == [g.name for g in grafts]
+    assert len(mirrored) == len(train) + 1
 
 
 def test_evaluate_full_clips_and_report(bank, tmp_path):

@@ -206,6 +206,10 @@ class RunConfig:
     """The chance a grafted arm comes mirrored from its donor's other side (``sim.motion.mirror_arm``): the
     musical walks' left-arm poses lie 31 degrees (RMS over its 4 joints, median frame) from every train
     clip's left arm, 17 from their right arms mirrored."""
+    mirror: bool = False
+    """Add the mirror image (:func:`sim.motion.mirror_clip`) of every train clip the filters keep (not of the
+    grafts): the left side doing what the right side did, turns and one-handed gestures the other way round --
+    twice the motion from the same captures (from session 27)."""
     seed_checkpoint: str = "policies/teacher/checkpoint.pt"
     """With --resume and no checkpoint in out_dir: continue from this committed checkpoint (and its
     train_log.csv beside it), so a fresh clone picks the run up where the last session left it."""

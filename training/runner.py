@@ -70,6 +70,9 @@ def load_training_clips(cfg: TeacherConfig):
         clips = [c for c in clips if str(c.meta.get("content", "")).startswith(pre)]
     if cfg.run.max_clips > 0:
         clips = clips[:cfg.run.max_clips]
+    if cfg.run.mirror:
+        from physhmr.sim.motion import mirrored_clips
+        clips = clips + mirrored_clips(clips)
     if cfg.run.graft_arms > 0:
         from physhmr.sim.motion import grafted_clips
         clips = clips + grafted_clips(train, cfg.run.graft_arms, cfg.run.graft_bases, cfg.run.graft_donors, cfg.run.seed,
