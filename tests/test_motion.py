@@ -379,3 +379,27 @@ def test_mirror_clip_reflects_the_body_turns_the_other_way_and_mirrors_back():
     np.testing.assert_allclose(back.hinges, c.hinges, atol=1e-12)
     np.testing.assert_allclose(back.body_pos, c.body_pos, atol=1e-6)
     assert [x.name for x in mirrored_clips([c, back])] == [m.name, m.name]
+
+
+def test_motion_mirror_cli_writes_the_mirrors_under_their_names_or_suffixed(tmp_path):
+    from dataclasses import replace
+
+    from physhmr.runtime.cli import build_parser
+    from physhmr.sim.motion import MIRROR_SUFFIX
+    from physhmr.sim.procedural import walk, wave
+
+    clips = [replace(walk(duration=1.0), name="d_walk-left_calm_001", meta={"content": "walk-left"}),
+             replace(wave(duration=1.0), name="d_wave-right-hand_calm_001", meta={"content": "wave-right-hand"})]
+    MotionLibrary(clips).save(tmp_path / "lib.npz")
+    a = build_parser().parse_args(["motion", "mirror", str(tmp_path / "lib.npz"), "--keep-names", "--out", str(tmp_path / "m.npz")])
+    assert a.func(a) == 0
+    m = MotionLibrary.load(tmp_path / "m.npz")
+    assert m.names == [c.name for c in clips] and [m[n].meta["content"] for n in m.names] == ["walk-right", "wave-left-hand"]
+    assert all(m[n].meta["mirror_of"] == n for n in m.names)
+    np.testing.assert_allclose(m["d_walk-left_calm_001"].root_pos[:, 1], -clips[0].root_pos[:, 1])
+    a = build_parser().parse_args(["motion", "mirror", str(tmp_path / "lib.npz"), "--contents", "wave", "--out", str(tmp_path / "w.npz")])
+    assert a.func(a) == 0
+    assert MotionLibrary.load(tmp_path / "w.npz").names == ["d_wave-right-hand_calm_001" + MIRROR_SUFFIX]
+    a = build_parser().parse_args(["motion", "mirror", str(tmp_path / "lib.npz"), "--contents", "kick", "--out", str(tmp_path / "k.npz")])
+    with pytest.raises(Exception, match="no clip's content starts with 'kick'"):
+        a.func(a)
