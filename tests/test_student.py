@@ -639,7 +639,7 @@ def test_student_config_rejects_unknown_fields():
 @pytest.mark.parametrize("path", sorted((REPO / "configs" / "student_ablations").glob("*.toml"))
                          + [REPO / "configs" / "student.toml", REPO / "configs" / "student_causal.toml",
                             REPO / "configs" / "student_runtime_start.toml", REPO / "configs" / "student_graft_causal.toml",
-                            REPO / "configs" / "student_mirror.toml"],
+                            REPO / "configs" / "student_mirror.toml", REPO / "configs" / "student_control.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -660,6 +660,12 @@ def test_student_configs_load(path):
         assert cfg.run.mirror and not base.run.mirror and cfg.run.out_dir == "runs/student_mirror"
         assert cfg.student.teacher_checkpoint == base.student.teacher_checkpoint and cfg.run.graft_arms == 200
         assert (REPO / cfg.run.seed_checkpoint).is_file()
+    if path.stem == "student_control":  # the default's recipe continued, nothing else changed but its folder
+        mirror = load_config(REPO / "configs" / "student_mirror.toml", cls=StudentConfig).to_dict()
+        ctl = cfg.to_dict()
+        assert ctl["run"].pop("out_dir") == "runs/student_control" and mirror["run"].pop("out_dir") == "runs/student_mirror"
+        assert mirror["run"].pop("mirror") and not ctl["run"].pop("mirror")
+        assert ctl == mirror  # the mirror run's control: only run.mirror differs
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
