@@ -13,7 +13,7 @@ A :class:`MotionLibrary` concatenates many clips in one file (``offsets`` delimi
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -405,12 +405,14 @@ ARM_JOINTS = ("Thorax", "Shoulder", "Elbow", "Wrist", "Hand")
 ARM_HINGES = tuple(i for i, n in enumerate(sk.HINGE_NAMES) if n.split("_")[1] in ARM_JOINTS)
 """The hinges of both arms (collar to hand), which :func:`graft_arms` takes from its donor."""
 _SIDE_HINGES = {side: [i for i in ARM_HINGES if sk.HINGE_NAMES[i].startswith(side + "_")] for side in "LR"}
-# the other side's hinge of each arm hinge (L_Elbow_x <-> R_Elbow_x), and the sign a mirror image gives it: the
-# reflection through the body's sagittal (x-z) plane turns a rotation about x or z the other way, one about y not
-_MIRROR_OF = {side: [sk.HINGE_NAMES.index(("R" if side == "L" else "L") + sk.HINGE_NAMES[i][1:]) for i in _SIDE_HINGES[side]]
-              for side in "LR"}
-_MIRROR_SIGN = {side: np.array([1.0 if sk.HINGE_NAMES[i].endswith("_y") else -1.0 for i in _SIDE_HINGES[side]])
-                for side in "LR"}
+# every hinge's mirror image, and the sign it takes: the other side's hinge (a spine hinge its own); the reflection
+# through the body's sagittal (x-z) plane turns a rotation about x or z the other way, one about y not
+_MIRROR_ALL = [sk.HINGE_NAMES.index({"L": "R", "R": "L"}[n[0]] + n[1:]) if n[:2] in ("L_", "R_") else i
+               for i, n in enumerate(sk.HINGE_NAMES)]
+_MIRROR_ALL_SIGN = np.array([1.0 if n.endswith("_y") else -1.0 for n in sk.HINGE_NAMES])
+# the same for each arm's hinges (L_Elbow_x <-> R_Elbow_x)
+_MIRROR_OF = {side: [_MIRROR_ALL[i] for i in _SIDE_HINGES[side]] for side in "LR"}
+_MIRROR_SIGN = {side: _MIRROR_ALL_SIGN[_SIDE_HINGES[side]] for side in "LR"}
 
 
 def ping_pong(index: np.ndarray, n: int) -> np.ndarray:
@@ -468,10 +470,6 @@ def graft_arms(base: MotionClip, donor: MotionClip, start: int = 0, name: str | 
     return MotionClip.from_hinges(name or default, base.fps, base.root_pos, base.root_quat, hinges, meta)
 
 
-# every hinge's mirror image: the other side's hinge (the spine's own), about x or z turned the other way
-_MIRROR_ALL = [sk.HINGE_NAMES.index({"L": "R", "R": "L"}[n[0]] + n[1:]) if n[:2] in ("L_", "R_") else i
-               for i, n in enumerate(sk.HINGE_NAMES)]
-_MIRROR_ALL_SIGN = np.array([1.0 if n.endswith("_y") else -1.0 for n in sk.HINGE_NAMES])
 MIRROR_SUFFIX = "~mirror"
 """What :func:`mirror_clip` appends to a clip's name by default."""
 
@@ -502,9 +500,9 @@ def mirror_clip(clip: MotionClip, name: str | None = None) -> MotionClip:
     feet = [sk.BODY_INDEX[n] for n in sk.FOOT_BODIES]
     out = MotionClip.from_hinges(name or clip.name + MIRROR_SUFFIX, clip.fps, root_pos, root_quat, hinges, meta)
     dz = float(np.median(clip.body_pos[:, feet, 2].min(axis=1)) - np.median(out.body_pos[:, feet, 2].min(axis=1)))
-    root_pos[:, 2] += dz
-    return MotionClip.from_hinges(out.name, clip.fps, root_pos, root_quat, hinges,
-                                  {**meta, "mirror_of": clip.name, "mirror_dz": f"{dz:.6f}"})
+    up = np.array([0.0, 0.0, dz])  # a vertical shift of the whole clip: positions move, nothing else changes
+    return replace(out, root_pos=out.root_pos + up, body_pos=out.body_pos + up, site_pos=out.site_pos + up,
+                   meta={**meta, "mirror_of": clip.name, "mirror_dz": f"{dz:.6f}"})
 
 
 def mirrored_clips(clips: Sequence[MotionClip]) -> list[MotionClip]:
