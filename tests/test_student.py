@@ -639,7 +639,8 @@ def test_student_config_rejects_unknown_fields():
 @pytest.mark.parametrize("path", sorted((REPO / "configs" / "student_ablations").glob("*.toml"))
                          + [REPO / "configs" / "student.toml", REPO / "configs" / "student_causal.toml",
                             REPO / "configs" / "student_runtime_start.toml", REPO / "configs" / "student_graft_causal.toml",
-                            REPO / "configs" / "student_mirror.toml", REPO / "configs" / "student_control.toml"],
+                            REPO / "configs" / "student_mirror.toml", REPO / "configs" / "student_control.toml",
+                            REPO / "configs" / "student_control_warm.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -666,6 +667,12 @@ def test_student_configs_load(path):
         assert ctl["run"].pop("out_dir") == "runs/student_control" and mirror["run"].pop("out_dir") == "runs/student_mirror"
         assert mirror["run"].pop("mirror") and not ctl["run"].pop("mirror")
         assert ctl == mirror  # the mirror run's control: only run.mirror differs
+    if path.stem == "student_control_warm":  # the control with Adam's moments estimated first, its own folder
+        ctl = load_config(REPO / "configs" / "student_control.toml", cls=StudentConfig).to_dict()
+        warm = cfg.to_dict()
+        assert warm["run"].pop("out_dir") == "runs/student_control_warm" and ctl["run"].pop("out_dir")
+        assert warm["student"].pop("adam_warmup_iters") > 0 and ctl["student"].pop("adam_warmup_iters") == 0
+        assert warm == ctl
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
@@ -738,6 +745,51 @@ def test_runner_distils_resumes_exports_and_the_runtime_runs_it(tmp_path, monkey
     assert p.mode == "v2a" and p.student.bundle.folder == folder
     s = p.run()
     assert s.ticks == clip.num_frames and s.nan_skipped == 0
+
+
+def test_resume_from_a_slim_checkpoint_estimates_adams_moments_before_moving_a_weight(tmp_path):
+    from physhmr.training.student import StudentRunner
+
+    teacher = make_teacher_checkpoint(tmp_path / "t.pt")
+    cfg = tiny_cfg(tmp_path, teacher, distill_iters=3, beta_decay_iters=2)
+    r = StudentRunner(cfg, clips=clips(), quiet=True)
+    for _ in range(3):
+        r.iterate()
+    slim = r.save_slim(tmp_path / "seed" / "checkpoint.pt")
+    assert "optim" not in torch.load(slim, weights_only=False)
+
+    def weights(runner):
+        sd = runner.model.state_dict()
+        return {k: v.clone() for k, v in sd.items() if "norm" not in k}  # (the obs normalisers keep counting)
+
+    def adam_steps(opt):
+        return sorted({int(st["step"]) for st in opt.state.values()})
+
+    cfg2 = tiny_cfg(tmp_path, teacher, distill_iters=10, beta_decay_iters=2, adam_warmup_iters=2)  # (all distill)
+    cfg2.run.out_dir = str(tmp_path / "resumed")
+    cfg2.run.seed_checkpoint = str(slim)
+    r2 = StudentRunner(cfg2, resume=True, clips=clips(), quiet=True)
+    assert r2.iteration == 3 and r2.adam_warmup_left == 2 and not r2.ppo.opt.state
+    w0 = weights(r2)
+    disc0 = {k: v.clone() for k, v in r2.amp.disc.state_dict().items()}
+    rows = [r2.iterate() for _ in range(2)]
+    assert [row["adam_warmup"] for row in rows] == [1, 1]
+    for k, v in weights(r2).items():  # two iterations of updates, no weight moved ...
+        assert torch.equal(v, w0[k]), k
+    for k, v in r2.amp.disc.state_dict().items():
+        if "norm" not in k:
+            assert torch.equal(v, disc0[k]), k
+    per_iter = cfg2.ppo.epochs * cfg2.ppo.minibatches
+    assert adam_steps(r2.ppo.opt) == [2 * per_iter]  # ... while Adam's moments saw every minibatch
+    assert all(float(st["exp_avg_sq"].abs().sum()) > 0 for st in r2.ppo.opt.state.values())
+    assert all(g["lr"] == cfg2.amp.lr for g in r2.amp.opt.param_groups)  # the discriminator's lr is restored
+    row = r2.iterate()
+    assert row["adam_warmup"] == 0 and r2.ppo.lr == cfg2.ppo.lr
+    assert any(not torch.equal(v, w0[k]) for k, v in weights(r2).items())  # now it learns
+    # a full checkpoint (optimiser states in it) resumes without a warm-up
+    r2.save_checkpoint()
+    r3 = StudentRunner(cfg2, resume=True, clips=clips(), quiet=True)
+    assert r3.adam_warmup_left == 0 and adam_steps(r3.ppo.opt) == [3 * per_iter]
 
 
 @needs_encoder

@@ -344,6 +344,11 @@ class StudentSettings:
     (session 4's Kin: ~6 s); the streams are built with it on first use."""
     runtime_reset_fall_share: float = 0.5
     """Of the ``runtime_reset`` episodes, the share placed as a fall reset (the others as a start)."""
+    adam_warmup_iters: int = 0
+    """On a resume from a checkpoint without the optimisers' states (the committed slim one), the first
+    this many iterations update Adam's moments with learning rate 0 (the policy's, the critic's and the
+    discriminator's weights stay put): a fresh Adam's first steps are ~lr per weight in the sign of one
+    noisy gradient, where the trained run's moments had averaged ~1,000 of them.  0: restart at once."""
 
 
 @dataclass

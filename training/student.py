@@ -193,6 +193,7 @@ class StudentRunner(RunnerBase):
         self.gen = torch.Generator().manual_seed(cfg.run.seed + 17)
         self.mix_rng = np.random.default_rng(cfg.run.seed + 99)
         self.recent: list[bool] = []
+        self.adam_warmup_left = 0
         self._resume(resume)
         self.obs = self.env.reset()
         if self.iteration == 0:
@@ -240,6 +241,8 @@ class StudentRunner(RunnerBase):
         self.model.load_state_dict(ck["model"])
         if "optim" in ck:
             load_adam_state(self.ppo.opt, ck["optim"])
+        else:  # a slim checkpoint: Adam restarts; its moments are estimated before it moves a weight
+            self.adam_warmup_left = self.cfg.student.adam_warmup_iters
         self.ppo.lr = ck.get("lr", self.ppo.lr)
         for g in self.ppo.opt.param_groups:
             g["lr"] = self.ppo.lr
@@ -270,6 +273,10 @@ class StudentRunner(RunnerBase):
         beta = beta_at(it, cfg)
         sample = phase != "distill" or cfg.student.explore_in_distill
         lr = cfg.ppo.lr if phase == "distill" else cfg.student.ppo_lr
+        warming = self.adam_warmup_left > 0
+        if warming:  # (see StudentSettings.adam_warmup_iters)
+            lr = 0.0
+            self.adam_warmup_left -= 1
         if self.ppo.lr != lr:
             self.ppo.lr = lr
             for g in self.ppo.opt.param_groups:
@@ -336,8 +343,14 @@ class StudentRunner(RunnerBase):
             with torch.no_grad():
                 logs["distill/rmse_rad"] = float(torch.sqrt(distill_loss(self.model.act_mean(roll_s), targets)))
         if self.amp is not None:  # the same log columns every iteration (nan: no policy windows to train on)
+            amp_lrs = [g["lr"] for g in self.amp.opt.param_groups]
+            if warming:
+                for g in self.amp.opt.param_groups:
+                    g["lr"] = 0.0
             logs.update(self.amp.update(torch.cat(fakes)) if fakes else
                         {k: float("nan") for k in ("amp/loss", "amp/d_real", "amp/d_fake", "amp/gp")})
+            for g, v in zip(self.amp.opt.param_groups, amp_lrs):
+                g["lr"] = v
         self.model.obs_norm.update(roll_s)
         self.model.critic_obs_norm.update(roll_c)
         t2 = time.perf_counter()
@@ -349,7 +362,7 @@ class StudentRunner(RunnerBase):
         success = 1.0 - float(np.mean(self.recent)) if self.recent else 0.0
         H = cfg.ppo.horizon
         row = {"iteration": self.iteration, "steps": self.steps, "wall_s": round(self.wall, 2), "phase": phase,
-               "beta": round(beta, 4), "teacher_share": round(teacher_share / H, 4),
+               "beta": round(beta, 4), "teacher_share": round(teacher_share / H, 4), "adam_warmup": int(warming),
                "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
                "update_s": round(t2 - t1, 3), "streams_built": self.streams.built,
                "streams_from_disk": self.streams.disk.hits if self.streams.disk is not None else 0}
