@@ -792,6 +792,43 @@ def test_resume_from_a_slim_checkpoint_estimates_adams_moments_before_moving_a_w
     assert r3.adam_warmup_left == 0 and adam_steps(r3.ppo.opt) == [3 * per_iter]
 
 
+def test_kept_snapshots_average_into_a_bundle(tmp_path):
+    import json
+
+    from physhmr.runtime.cli import main as cli_main
+    from physhmr.training.student import StudentRunner, average_checkpoints, run_snapshots
+
+    teacher = make_teacher_checkpoint(tmp_path / "t.pt")
+    cfg = tiny_cfg(tmp_path, teacher, distill_iters=6, beta_decay_iters=2)
+    cfg.run.keep_checkpoints = True
+    r = StudentRunner(cfg, clips=clips(), quiet=True)
+    steps = []
+    for _ in range(3):
+        r.iterate()
+        r.save_checkpoint()
+        steps.append(r.steps)
+    snaps = run_snapshots(cfg.run.out_dir)
+    assert [int(p.stem) for p in snaps] == steps and run_snapshots(cfg.run.out_dir, steps[1]) == snaps[1:]
+    cks = [torch.load(p, weights_only=False) for p in snaps]
+    assert all("optim" not in ck for ck in cks)
+    avg = average_checkpoints(cks[1:])
+    w = "actor.0.weight"
+    assert not torch.equal(cks[1]["model"][w], cks[2]["model"][w])
+    assert torch.allclose(avg["model"][w], (cks[1]["model"][w] + cks[2]["model"][w]) / 2, atol=1e-7)
+    assert torch.equal(avg["model"]["obs_norm.mean"], cks[2]["model"]["obs_norm.mean"])  # the last one's
+    assert avg["average_of"] == steps[1:] and avg["steps"] == steps[2]
+    out = tmp_path / "avg_bundle"
+    assert cli_main(["export", "student", "--run", cfg.run.out_dir, "--out", str(out),
+                     "--average-from", str(steps[1] / 1e6)]) == 0
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["metrics"]["weights_averaged_over_steps"] == steps[1:]
+    assert torch.equal(torch.load(out / "checkpoint.pt", weights_only=False)["model"][w], avg["model"][w])
+    with pytest.raises(SystemExit, match="no snapshots"):
+        cli_main(["export", "student", "--run", cfg.run.out_dir, "--out", str(out), "--average-from", "1000"])
+    with pytest.raises(ValueError, match="no checkpoints"):
+        average_checkpoints([])
+
+
 @needs_encoder
 def test_bench_track_and_v2a_rows(tmp_path):
     """The harness's physics rows run the runtime's policies on synthetic streams; the visual checks

@@ -152,10 +152,17 @@ def _train_streams(args) -> int:
 
 
 def _export_student(args) -> int:
-    from .student import export_from_checkpoint
+    from .student import export_from_checkpoint, run_snapshots
+    average = None
+    if args.average_from is not None:
+        average = run_snapshots(args.run, int(round(args.average_from * 1e6)))
+        if not average:
+            raise SystemExit(f"no snapshots at or after {args.average_from} M steps in {Path(args.run) / 'snapshots'} "
+                             "(the run keeps them with run.keep_checkpoints = true)")
     folder = export_from_checkpoint(Path(args.run) / "checkpoint.pt", args.out,
-                                    json.loads(Path(args.metrics).read_text()) if args.metrics else None)
-    print(f"exported {folder}")
+                                    json.loads(Path(args.metrics).read_text()) if args.metrics else None,
+                                    average=average)
+    print(f"exported {folder}" + (f" (the average of {len(average)} snapshots)" if average else ""))
     return 0
 
 
@@ -200,6 +207,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--run", default="runs/student", help="run folder with checkpoint.pt")
     e.add_argument("--out", default=str(REPO_ROOT / "policies" / "default"))
     e.add_argument("--metrics", default=None, help="JSON of metrics to embed in the manifest")
+    e.add_argument("--average-from", type=float, default=None, metavar="M",
+                   help="export the average of the run's snapshots (run.keep_checkpoints) from M million steps on")
     e.set_defaults(func=_export_student)
 
     ev = sub.add_parser("eval", help="evaluate policies")

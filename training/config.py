@@ -185,6 +185,11 @@ class RunConfig:
     total_steps: int = 100_000_000
     """Planned sample budget (control steps, all ranks)."""
     checkpoint_minutes: float = 5.0
+    keep_checkpoints: bool = False
+    """The student: every checkpoint save also keeps a slim copy (no optimiser states, ~9 MB) as
+    ``<out_dir>/snapshots/<steps>.pt``, for ``physhmr export student --average-from`` (the average of a run's
+    later snapshots; session 28: the continuation's last iterate was 1.7 mm worse on the test walks than the
+    average of its last ten)."""
     library: str = "data/bandai_lib.npz"
     """MotionLibrary npz (``physhmr motion import``); relative paths resolve against the repo root or CWD."""
     split_file: str = ""

@@ -228,6 +228,11 @@ class StudentRunner(RunnerBase):
             d["amp"] = a
         return d
 
+    def save_checkpoint(self) -> None:
+        super().save_checkpoint()
+        if self.cfg.run.keep_checkpoints and self.rank == 0:
+            self.save_slim(self.checkpoint_path.parent / "snapshots" / f"{self.steps:012d}.pt")
+
     def save_slim(self, path: str | Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -382,6 +387,8 @@ def slim_checkpoint(ck: dict) -> dict:
 
 
 def _write_bundle(model, folder, cfg, ck: dict, log_path: Path | None, metrics: dict | None) -> Path:
+    if ck.get("average_of"):
+        metrics = {**(metrics or {}), "weights_averaged_over_steps": list(ck["average_of"])}
     from .export import export_student_bundle, onnx_parity
 
     folder = export_student_bundle(model, folder, cfg, ck["steps"], resolve(cfg.student.encoder), metrics=metrics,
@@ -401,16 +408,56 @@ def export_from_runner(runner: StudentRunner, folder: str | Path, metrics: dict 
     return _write_bundle(runner.model, folder, runner.cfg, runner.state_dict(), runner.log_path, metrics)
 
 
-def export_from_checkpoint(checkpoint: str | Path, folder: str | Path, metrics: dict | None = None) -> Path:
-    """Bundle + slim checkpoint (+ the log beside the checkpoint) from a run's checkpoint.pt."""
-    from physhmr.sim.tomlconfig import merge_into
-
-    path = Path(checkpoint)
+def _load_student_checkpoint(path: Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"student checkpoint not found: {path}")
     ck = torch.load(path, map_location="cpu", weights_only=False)
     if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
         raise ValueError(f"{path}: obs spec v{ck.get('obs_spec_version')} != v{obs_spec.OBS_SPEC_VERSION}")
+    return ck
+
+
+def average_checkpoints(cks: list[dict]) -> dict:
+    """The uniform average of the checkpoints' network weights (a slim checkpoint): the running
+    normalisers (observations, value), counters, config and everything else are the last one's.  The
+    checkpoints must come from one run (same shapes, the same clips); ``average_of`` lists their steps."""
+    if not cks:
+        raise ValueError("average_checkpoints: no checkpoints")
+    last = cks[-1]
+    for ck in cks:
+        if ck["model"].keys() != last["model"].keys() or any(
+                ck["model"][k].shape != v.shape for k, v in last["model"].items()):
+            raise ValueError(f"average_checkpoints: the checkpoint at {ck.get('steps')} steps has other weights "
+                             f"than the one at {last.get('steps')}")
+    model = {}
+    for k, v in last["model"].items():
+        if "norm" in k.split(".")[0] or not torch.is_floating_point(v):
+            model[k] = v.clone()
+        else:
+            model[k] = (sum(ck["model"][k].double() for ck in cks) / len(cks)).to(v.dtype)
+    out = slim_checkpoint(dict(last))
+    out["model"] = model
+    out["average_of"] = [int(ck["steps"]) for ck in cks]
+    return out
+
+
+def run_snapshots(run: str | Path, from_steps: int = 0) -> list[Path]:
+    """A run's kept checkpoints (``run.keep_checkpoints``) at or after ``from_steps``, oldest first."""
+    snaps = sorted(Path(run, "snapshots").glob("*.pt"))
+    return [p for p in snaps if int(p.stem) >= from_steps]
+
+
+def export_from_checkpoint(checkpoint: str | Path, folder: str | Path, metrics: dict | None = None,
+                           average: list[str | Path] | None = None) -> Path:
+    """Bundle + slim checkpoint (+ the log beside the checkpoint) from a run's checkpoint.pt; with
+    ``average`` (checkpoint paths), from the average of their weights (``average_checkpoints``)."""
+    from physhmr.sim.tomlconfig import merge_into
+
+    path = Path(checkpoint)
+    if average:
+        ck = average_checkpoints([_load_student_checkpoint(Path(p)) for p in average])
+    else:
+        ck = _load_student_checkpoint(path)
     cfg = merge_into(StudentConfig(), ck["config"], f"{path}:config")
     model = ActorCritic(S_DIM, sk.NUM_HINGES, cfg.ppo, critic_obs_dim=C_DIM)
     model.load_state_dict(ck["model"])
