@@ -640,7 +640,7 @@ def test_student_config_rejects_unknown_fields():
                          + [REPO / "configs" / "student.toml", REPO / "configs" / "student_causal.toml",
                             REPO / "configs" / "student_runtime_start.toml", REPO / "configs" / "student_graft_causal.toml",
                             REPO / "configs" / "student_mirror.toml", REPO / "configs" / "student_control.toml",
-                            REPO / "configs" / "student_control_warm.toml"],
+                            REPO / "configs" / "student_control_warm.toml", REPO / "configs" / "student_anneal.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -673,6 +673,19 @@ def test_student_configs_load(path):
         assert warm["run"].pop("out_dir") == "runs/student_control_warm" and ctl["run"].pop("out_dir")
         assert warm["student"].pop("adam_warmup_iters") > 0 and ctl["student"].pop("adam_warmup_iters") == 0
         assert warm == ctl
+    if path.stem == "student_anneal":  # the warm control continued, PPO's learning rate annealed, its own folder
+        from physhmr.training.student import ppo_lr_at
+        warm = load_config(REPO / "configs" / "student_control_warm.toml", cls=StudentConfig)
+        a, b = cfg.student.ppo_lr_anneal
+        assert a == 49_160_192 and b == cfg.run.total_steps and cfg.run.keep_checkpoints
+        assert ppo_lr_at(a, cfg) == warm.student.ppo_lr and ppo_lr_at(b, cfg) == 0.0
+        ann, w = cfg.to_dict(), warm.to_dict()
+        for d in (ann, w):
+            for k in ("out_dir", "total_steps", "keep_checkpoints"):
+                d["run"].pop(k)
+            for k in ("ppo_lr_anneal", "ppo_lr_final"):
+                d["student"].pop(k)
+        assert ann == w
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
@@ -790,6 +803,49 @@ def test_resume_from_a_slim_checkpoint_estimates_adams_moments_before_moving_a_w
     r2.save_checkpoint()
     r3 = StudentRunner(cfg2, resume=True, clips=clips(), quiet=True)
     assert r3.adam_warmup_left == 0 and adam_steps(r3.ppo.opt) == [3 * per_iter]
+
+
+def test_ppo_lr_anneal_is_linear_between_its_steps_and_checked():
+    from physhmr.training.student import ppo_lr_at
+
+    cfg = load_config(None, {"student": {"ppo_lr": 2e-5}}, cls=StudentConfig)
+    assert ppo_lr_at(10**9, cfg) == 2e-5  # (off by default)
+    cfg = load_config(None, {"student": {"ppo_lr": 2e-5, "ppo_lr_anneal": [1000, 3000], "ppo_lr_final": 4e-6}},
+                      cls=StudentConfig)
+    got = [ppo_lr_at(s, cfg) for s in (0, 1000, 2000, 2500, 3000, 10**9)]
+    np.testing.assert_allclose(got, [2e-5, 2e-5, 1.2e-5, 8e-6, 4e-6, 4e-6], rtol=1e-12)
+    for bad, msg in (([3000, 1000], "from_steps < to_steps"), ([5], "expected \\[from_steps, to_steps\\]"),
+                     (["a", "b"], "expected \\[from_steps, to_steps\\]")):
+        cfg.student.ppo_lr_anneal = bad
+        with pytest.raises(ValueError, match=msg):
+            ppo_lr_at(0, cfg)
+    cfg.student.ppo_lr_anneal, cfg.student.ppo_lr_final = [0, 10], -1e-5
+    with pytest.raises(ValueError, match="ppo_lr_final"):
+        ppo_lr_at(0, cfg)
+
+
+def test_the_runner_anneals_ppos_learning_rate_and_stops_at_zero(tmp_path):
+    from physhmr.training.student import StudentRunner
+
+    teacher = make_teacher_checkpoint(tmp_path / "t.pt")
+    per = 8 * 4  # horizon x envs: steps per iteration; PPO from iteration 3 (2 distilling, 1 critic warm-up)
+    cfg = tiny_cfg(tmp_path, teacher, ppo_lr=2e-5, ppo_lr_anneal=[3 * per, 5 * per], ppo_lr_final=0.0)
+    cfg.ppo.desired_kl = 0.0  # (as configs/student.toml: no KL-adaptive learning rate on top)
+    r = StudentRunner(cfg, clips=clips(), quiet=True)
+    lrs = []
+    for _ in range(5):
+        r.iterate()
+        lrs.append(r.ppo.lr)
+    np.testing.assert_allclose(lrs[2:], [2e-5, 2e-5, 1e-5], rtol=1e-12)  # warm-up, PPO at ppo_lr, half-way
+    w = {k: v.clone() for k, v in r.model.state_dict().items() if "norm" not in k}
+    r.iterate()
+    assert r.ppo.lr == 0.0
+    for k, v in r.model.state_dict().items():  # annealed to 0: the weights stay where the anneal left them
+        if "norm" not in k:
+            assert torch.equal(v, w[k]), k
+    bad = tiny_cfg(tmp_path, teacher, ppo_lr_anneal=[5, 1])
+    with pytest.raises(ValueError, match="ppo_lr_anneal"):
+        StudentRunner(bad, clips=clips(), quiet=True)
 
 
 def test_kept_snapshots_average_into_a_bundle(tmp_path):

@@ -354,6 +354,13 @@ class StudentSettings:
     this many iterations update Adam's moments with learning rate 0 (the policy's, the critic's and the
     discriminator's weights stay put): a fresh Adam's first steps are ~lr per weight in the sign of one
     noisy gradient, where the trained run's moments had averaged ~1,000 of them.  0: restart at once."""
+    ppo_lr_anneal: list[int] = field(default_factory=list)
+    """[from_steps, to_steps]: ``ppo_lr`` held until from_steps, then lowered linearly to ``ppo_lr_final`` at
+    to_steps and held there (``ppo_lr_at``); empty: ``ppo_lr`` throughout.  PPO's fixed learning rate leaves a
+    run's checkpoints scattered about its mean (session 28: their average beat the last by 1.7 mm of walk
+    MPJPE); an anneal settles the iterate where averaging only reads it off."""
+    ppo_lr_final: float = 0.0
+    """Learning rate at the end of ``ppo_lr_anneal``."""
 
 
 @dataclass

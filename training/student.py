@@ -54,6 +54,24 @@ def beta_at(iteration: int, cfg) -> float:
     return float(s.beta_start * max(0.0, 1.0 - iteration / s.beta_decay_iters))
 
 
+def ppo_lr_at(steps: int, cfg) -> float:
+    """The PPO phase's learning rate after ``steps`` env steps: ``student.ppo_lr``, annealed linearly to
+    ``student.ppo_lr_final`` over ``student.ppo_lr_anneal`` = [from_steps, to_steps] when that is set."""
+    s = cfg.student
+    if not s.ppo_lr_anneal:
+        return float(s.ppo_lr)
+    try:
+        a, b = (int(x) for x in s.ppo_lr_anneal)
+    except (TypeError, ValueError):
+        raise ValueError(f"student.ppo_lr_anneal {s.ppo_lr_anneal!r}: expected [from_steps, to_steps]") from None
+    if not 0 <= a < b:
+        raise ValueError(f"student.ppo_lr_anneal {list(s.ppo_lr_anneal)}: expected 0 <= from_steps < to_steps")
+    if not s.ppo_lr_final >= 0:
+        raise ValueError(f"student.ppo_lr_final {s.ppo_lr_final!r}: expected a learning rate >= 0")
+    f = min(1.0, max(0.0, (steps - a) / (b - a)))
+    return float(s.ppo_lr + f * (s.ppo_lr_final - s.ppo_lr))
+
+
 def phase_at(iteration: int, cfg) -> str:
     """"distill" | "warmup" | "ppo" (see the module docstring)."""
     s = cfg.student
@@ -171,6 +189,7 @@ class StudentRunner(RunnerBase):
         self._setup_base(cfg, quiet, cfg.ppo.torch_threads)
         if self.world > 1:
             raise ValueError("the student runner is single-process (DDP is the teacher's)")
+        ppo_lr_at(0, cfg)  # a malformed anneal fails here, not an hour into the run
         self.test_names: list[str] = []
         if clips is None:
             clips, self.test_names = load_training_clips(cfg)
@@ -277,7 +296,7 @@ class StudentRunner(RunnerBase):
         phase = phase_at(it, cfg)
         beta = beta_at(it, cfg)
         sample = phase != "distill" or cfg.student.explore_in_distill
-        lr = cfg.ppo.lr if phase == "distill" else cfg.student.ppo_lr
+        lr = cfg.ppo.lr if phase == "distill" else ppo_lr_at(self.steps, cfg)
         warming = self.adam_warmup_left > 0
         if warming:  # (see StudentSettings.adam_warmup_iters)
             lr = 0.0
