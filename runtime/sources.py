@@ -95,10 +95,10 @@ class Source(ABC):
             return
         start_wall = None
         for f in frames:
-            if start_wall is None:
-                start_wall, start_ts = time.monotonic(), f.timestamp
-            due = start_wall + (f.timestamp - start_ts)
             now = time.monotonic()
+            if start_wall is None:  # the schedule starts when the first frame is ready: it is due then, exactly
+                start_wall, start_ts = now, f.timestamp
+            due = start_wall + (f.timestamp - start_ts)
             if due > now:
                 time.sleep(due - now)
             # delivered when due, or when it was ready if decoding ran late (a repeat is due with its original)
