@@ -128,6 +128,27 @@ def max_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
+def save_atomic(obj, path: str | Path) -> Path:
+    """``torch.save`` through a temporary file, so a crash mid-write never leaves a truncated checkpoint."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def read_checkpoint(path: str | Path, what: str = "checkpoint") -> dict:
+    """A run's checkpoint, refused (naming the file) when missing or written for another observation spec."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
+        raise ValueError(f"{path}: obs spec v{ck.get('obs_spec_version')} != v{obs_spec.OBS_SPEC_VERSION}")
+    return ck
+
+
 class RunnerBase(ABC):
     """What every training runner shares: ranks, seeding, the output folder, the atomic checkpoint,
     the CSV log, seeding a run from a committed checkpoint, and the SIGTERM-safe ``train`` loop with
@@ -210,18 +231,16 @@ class RunnerBase(ABC):
     def iterate(self) -> dict:
         """One training iteration; returns the log row (with ``steps``)."""
 
-    def save_checkpoint(self) -> None:
+    def save_checkpoint(self) -> dict | None:
+        """Write ``state_dict()`` to ``checkpoint_path`` (rank 0; others write nothing); returns what it wrote."""
         if self.rank != 0:
-            return
-        tmp = self.checkpoint_path.with_suffix(".tmp")
-        torch.save(self.state_dict(), tmp)
-        os.replace(tmp, self.checkpoint_path)
+            return None
+        d = self.state_dict()
+        save_atomic(d, self.checkpoint_path)
+        return d
 
     def _load_checkpoint_file(self) -> dict:
-        ck = torch.load(self.checkpoint_path, map_location="cpu", weights_only=False)
-        if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
-            raise ValueError(f"{self.checkpoint_path}: obs spec v{ck.get('obs_spec_version')} != v{obs_spec.OBS_SPEC_VERSION}")
-        return ck
+        return read_checkpoint(self.checkpoint_path)
 
     def write_log(self, row: dict) -> None:
         if self.rank != 0:

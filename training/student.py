@@ -35,7 +35,7 @@ from physhmr.sim import obs_spec, skeleton as sk
 from .config import StudentConfig, load_config, parse_overrides
 from .ppo import PPO, ActorCritic, load_adam_state
 from .reference import ReferenceBank
-from .runner import RunnerBase, load_training_clips, max_rss_mb, resolve, rollout_columns
+from .runner import RunnerBase, load_training_clips, max_rss_mb, read_checkpoint, resolve, rollout_columns, save_atomic
 from .student_env import StudentEnv, Teacher, student_targets
 
 S_DIM = obs_spec.STUDENT.size
@@ -237,28 +237,20 @@ class StudentRunner(RunnerBase):
                     "np_global": np.random.get_state()},
             "config": self.cfg.to_dict(), "obs_spec_version": obs_spec.OBS_SPEC_VERSION,
             "teacher": {"checkpoint": str(self.teacher.path), "steps": self.teacher.steps},
+            "optim": self.ppo.opt.state_dict(),
         }
-        if not slim:
-            d["optim"] = self.ppo.opt.state_dict()
         if self.amp is not None:
-            a = self.amp.state_dict()
-            if slim:
-                a.pop("opt")
-            d["amp"] = a
+            d["amp"] = self.amp.state_dict()
+        return slim_checkpoint(d) if slim else d
+
+    def save_checkpoint(self) -> dict | None:
+        d = super().save_checkpoint()
+        if d is not None and self.cfg.run.keep_checkpoints:  # the same state, slim (run.keep_checkpoints)
+            save_atomic(slim_checkpoint(d), self.checkpoint_path.parent / "snapshots" / f"{self.steps:012d}.pt")
         return d
 
-    def save_checkpoint(self) -> None:
-        super().save_checkpoint()
-        if self.cfg.run.keep_checkpoints and self.rank == 0:
-            self.save_slim(self.checkpoint_path.parent / "snapshots" / f"{self.steps:012d}.pt")
-
     def save_slim(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        torch.save(self.state_dict(slim=True), tmp)
-        tmp.replace(path)
-        return path
+        return save_atomic(self.state_dict(slim=True), path)
 
     def load_checkpoint(self) -> None:
         ck = self._load_checkpoint_file()
@@ -427,15 +419,6 @@ def export_from_runner(runner: StudentRunner, folder: str | Path, metrics: dict 
     return _write_bundle(runner.model, folder, runner.cfg, runner.state_dict(), runner.log_path, metrics)
 
 
-def _load_student_checkpoint(path: Path) -> dict:
-    if not path.is_file():
-        raise FileNotFoundError(f"student checkpoint not found: {path}")
-    ck = torch.load(path, map_location="cpu", weights_only=False)
-    if ck.get("obs_spec_version") != obs_spec.OBS_SPEC_VERSION:
-        raise ValueError(f"{path}: obs spec v{ck.get('obs_spec_version')} != v{obs_spec.OBS_SPEC_VERSION}")
-    return ck
-
-
 def average_checkpoints(cks: list[dict]) -> dict:
     """The uniform average of the checkpoints' network weights (a slim checkpoint): the running
     normalisers (observations, value), counters, config and everything else are the last one's.  The
@@ -474,9 +457,9 @@ def export_from_checkpoint(checkpoint: str | Path, folder: str | Path, metrics: 
 
     path = Path(checkpoint)
     if average:
-        ck = average_checkpoints([_load_student_checkpoint(Path(p)) for p in average])
+        ck = average_checkpoints([read_checkpoint(p, "student checkpoint") for p in average])
     else:
-        ck = _load_student_checkpoint(path)
+        ck = read_checkpoint(path, "student checkpoint")
     cfg = merge_into(StudentConfig(), ck["config"], f"{path}:config")
     model = ActorCritic(S_DIM, sk.NUM_HINGES, cfg.ppo, critic_obs_dim=C_DIM)
     model.load_state_dict(ck["model"])
