@@ -45,7 +45,7 @@ def tiny_cfg(tmp_path: Path, teacher: Path, env: dict | None = None, **student) 
                     "critic_warmup_iters": 1},
             "run": {"out_dir": str(tmp_path / "run"), "seed_checkpoint": ""},
             "student": {"teacher_checkpoint": str(teacher), "encoder": str(ENCODER), "distill_iters": 2,
-                        "beta_decay_iters": 2, "streams_per_clip": 2, **student},
+                        "beta_decay_iters": 2, "streams_per_clip": 2, "prefail_ticks": 8, **student},
             "amp": {"hidden": [32], "steps": 2, "batch": 32, "replay_size": 256}}
     return load_config(None, over, cls=StudentConfig)
 
@@ -640,7 +640,8 @@ def test_student_config_rejects_unknown_fields():
                          + [REPO / "configs" / "student.toml", REPO / "configs" / "student_causal.toml",
                             REPO / "configs" / "student_runtime_start.toml", REPO / "configs" / "student_graft_causal.toml",
                             REPO / "configs" / "student_mirror.toml", REPO / "configs" / "student_control.toml",
-                            REPO / "configs" / "student_control_warm.toml", REPO / "configs" / "student_anneal.toml"],
+                            REPO / "configs" / "student_control_warm.toml", REPO / "configs" / "student_anneal.toml",
+                            REPO / "configs" / "student_replay.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -686,6 +687,17 @@ def test_student_configs_load(path):
             for k in ("ppo_lr_anneal", "ppo_lr_final"):
                 d["student"].pop(k)
         assert ann == w
+    if path.stem == "student_replay":  # the warm control with the distillation replay, its own folder and stop
+        warm = load_config(REPO / "configs" / "student_control_warm.toml", cls=StudentConfig)
+        assert cfg.student.replay_size > 0 and warm.student.replay_size == 0 and not cfg.student.replay_all_states
+        assert cfg.run.total_steps == 49_160_192 and cfg.run.keep_checkpoints and cfg.run.out_dir == "runs/student_replay"
+        rep, w = cfg.to_dict(), warm.to_dict()
+        for d in (rep, w):
+            for k in ("out_dir", "total_steps", "keep_checkpoints"):
+                d["run"].pop(k)
+            for k in ("replay_size", "replay_coef", "prefail_ticks"):
+                d["student"].pop(k)
+        assert rep == w
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
@@ -985,3 +997,97 @@ def test_committed_default_bundle_is_the_runtimes_default():
     assert t.shape == (sk.NUM_HINGES,) and np.isfinite(t).all()
     assert p.bundle.manifest["data"]["licence"] == "CC BY-NC 4.0" and p.bundle.manifest["training"]["steps"] > 0
     assert (DEFAULT_STUDENT / "checkpoint.pt").stat().st_size < 20e6
+
+
+# ----------------------------------------------------------------------------- distillation replay
+
+
+def test_steps_to_failure_counts_within_one_episode():
+    from physhmr.training.student import steps_to_failure
+
+    term = np.zeros((6, 3), bool)
+    done = np.zeros((6, 3), bool)
+    term[3, 0] = done[3, 0] = True  # env 0: fails at tick 3; its next episode times out at tick 5
+    done[5, 0] = True
+    done[1, 1] = True  # env 1: times out at tick 1; the next episode fails at tick 4
+    term[4, 1] = done[4, 1] = True  # env 2: runs past the data
+    s = steps_to_failure(term, done)
+    assert s[:, 0].tolist() == [3, 2, 1, 0, -1, -1]
+    assert s[:, 1].tolist() == [-1, -1, 2, 1, 0, -1]
+    assert s[:, 2].tolist() == [-1] * 6
+    with pytest.raises(ValueError, match="must be done"):
+        steps_to_failure(term, np.zeros_like(done))
+    with pytest.raises(ValueError, match="same"):
+        steps_to_failure(term, done[:5])
+
+
+def test_distill_replay_is_first_in_first_out_and_resumes_its_newest():
+    from physhmr.training.student import DistillReplay
+
+    r = DistillReplay(4, obs_dim=2, act_dim=1)
+    with pytest.raises(ValueError, match="empty"):
+        r.sample(1, torch.Generator())
+    rows = torch.arange(6, dtype=torch.float32)
+    r.add(torch.stack([rows, -rows], 1)[:3], rows[:3, None])
+    r.add(torch.stack([rows, -rows], 1)[3:], rows[3:, None])
+    assert r.n == 4 and r.added == 6
+    obs, tgt = r.sample(200, torch.Generator().manual_seed(0))
+    assert set(tgt[:, 0].tolist()) == {2.0, 3.0, 4.0, 5.0} and torch.equal(obs[:, 0], tgt[:, 0])
+    d = r.state_dict()
+    assert d["targets"][:, 0].tolist() == [2.0, 3.0, 4.0, 5.0]  # oldest first
+    small = DistillReplay(3, obs_dim=2, act_dim=1)
+    small.load_state_dict(d)
+    assert small.n == 3 and small.state_dict()["targets"][:, 0].tolist() == [3.0, 4.0, 5.0] and small.added == 6
+    with pytest.raises(ValueError, match="does not fit"):
+        DistillReplay(4, obs_dim=3, act_dim=1).load_state_dict(d)
+    with pytest.raises(ValueError, match="size"):
+        DistillReplay(0)
+
+
+def test_the_runner_replays_the_states_before_a_failure_and_resumes_them(tmp_path):
+    from physhmr.training.student import StudentRunner, slim_checkpoint
+
+    teacher = make_teacher_checkpoint(tmp_path / "t.pt")
+    per = 8 * 4
+    cfg = tiny_cfg(tmp_path, teacher, termination_distance=0.3, replay_size=10_000, prefail_ticks=4)
+    r = StudentRunner(cfg, clips=clips(), quiet=True)
+    rows = [r.iterate() for _ in range(4)]
+    assert np.isnan(rows[0]["distill/prefail_share"])  # the first rollout waits for the second's flags
+    shares = [row["distill/prefail_share"] for row in rows[1:]]
+    assert r.replay.n == round(sum(shares) * per) > 0  # exactly the states labelled pre-failure
+    assert all(0 <= s <= 1 for s in shares) and any(0 < s < 1 for s in shares)
+    assert np.isfinite(rows[-1]["distill/rmse_prefail_rad"])
+    assert any(np.isfinite(row["distill/rmse_other_rad"]) for row in rows[1:])
+    assert np.isfinite(rows[-1]["distill/replay_loss"]) and "distill/replay_loss" not in rows[1]
+    r.save_checkpoint()
+    ck = torch.load(r.checkpoint_path, weights_only=False)
+    assert len(ck["replay"]["obs"]) == r.replay.n and "replay" not in slim_checkpoint(ck)
+    r2 = StudentRunner(cfg, resume=True, clips=clips(), quiet=True)
+    assert torch.equal(r2.replay.state_dict()["obs"], r.replay.state_dict()["obs"])
+    every = tiny_cfg(tmp_path / "b", teacher, replay_size=10_000, replay_all_states=True)
+    rb = StudentRunner(every, clips=clips(), quiet=True)
+    for _ in range(3):
+        rb.iterate()
+    assert rb.replay.n == 3 * per
+    for bad in (0, 9):  # 1 .. ppo.horizon
+        with pytest.raises(ValueError, match="prefail_ticks"):
+            StudentRunner(tiny_cfg(tmp_path / "c", teacher, prefail_ticks=bad), clips=clips(), quiet=True)
+
+
+def test_the_replays_loss_is_what_changes_the_update(tmp_path):
+    from physhmr.training.student import StudentRunner
+
+    teacher = make_teacher_checkpoint(tmp_path / "t.pt")
+
+    def weights(name, **kw):
+        r = StudentRunner(tiny_cfg(tmp_path / name, teacher, replay_all_states=True, **kw), clips=clips(),
+                          quiet=True)
+        for _ in range(3):
+            r.iterate()
+        return r.model.state_dict()
+
+    off, zero, on = weights("off"), weights("zero", replay_size=64, replay_coef=0.0), \
+        weights("on", replay_size=64, replay_coef=1.0)
+    w = "actor.0.weight"
+    assert torch.equal(off[w], zero[w])  # a replay at weight 0 leaves the run bit-identical
+    assert not torch.equal(off[w], on[w])

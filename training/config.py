@@ -361,6 +361,23 @@ class StudentSettings:
     MPJPE); an anneal settles the iterate where averaging only reads it off."""
     ppo_lr_final: float = 0.0
     """Learning rate at the end of ``ppo_lr_anneal``."""
+    prefail_ticks: int = 30
+    """A visited state is *pre-failure* when its episode ends in a failure (``ImitationEnv``'s termination:
+    a fall or the body ``termination_distance`` off the reference) within this many control ticks of it
+    (``steps_to_failure``; decided one rollout late, so at most ``ppo.horizon``).  The log's
+    ``distill/rmse_prefail_rad`` and ``distill/prefail_share``; the states ``replay_size`` keeps."""
+    replay_size: int = 0
+    """Distillation replay (``DistillReplay``): keep up to this many (student observation, teacher target)
+    pairs of earlier rollouts -- the pre-failure states (``prefail_ticks``), or every visited state with
+    ``replay_all_states`` (DAgger's aggregated data set, bounded) -- and add, in each minibatch of the
+    update, ``replay_coef`` x the distillation loss on as many of them drawn at random.  The teacher is fixed,
+    so a stored target stays the right label for its state.  On-policy only, the states that precede a
+    fall are ~1-5 % of each rollout's and are forgotten by the next; 0: off."""
+    replay_all_states: bool = False
+    """With ``replay_size``: keep every visited state, not only the pre-failure ones."""
+    replay_coef: float = 0.5
+    """Weight of the replayed states' distillation loss relative to the rollout's own (both times the
+    phase's distillation coefficient)."""
 
 
 @dataclass

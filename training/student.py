@@ -97,6 +97,79 @@ def distill_loss(mean: torch.Tensor, teacher_target: torch.Tensor) -> torch.Tens
     return ((OFFSET + SCALE * mean - teacher_target) ** 2).mean()
 
 
+def steps_to_failure(terminated: np.ndarray, done: np.ndarray) -> np.ndarray:
+    """(T, N) int: for each step of a rollout (``terminated``, ``done`` as the env's per-step flags, rows in
+    time order), how many ticks later its episode ends in a failure -- 0 on the failing step itself -- or -1
+    where the episode ends otherwise (a time-out) or is still running at the end of the data."""
+    terminated = np.asarray(terminated, bool)
+    done = np.asarray(done, bool)
+    if terminated.shape != done.shape or terminated.ndim != 2:
+        raise ValueError(f"steps_to_failure: terminated {terminated.shape} and done {done.shape} must be the "
+                         "same (T, N)")
+    if (terminated & ~done).any():
+        raise ValueError("steps_to_failure: a terminated step must be done")
+    out = np.full(terminated.shape, -1, np.int64)
+    nxt = np.full(terminated.shape[1], -1, np.int64)
+    for t in range(terminated.shape[0] - 1, -1, -1):
+        nxt = np.where(terminated[t], 0, np.where(done[t] | (nxt < 0), -1, nxt + 1))
+        out[t] = nxt
+    return out
+
+
+class DistillReplay:
+    """A bounded DAgger data set (``student.replay_size``): raw student observations of earlier rollouts with
+    the teacher's target at each, first in first out; :meth:`sample` draws a minibatch of them uniformly."""
+
+    def __init__(self, size: int, obs_dim: int = S_DIM, act_dim: int = sk.NUM_HINGES):
+        if size < 1:
+            raise ValueError(f"DistillReplay: size must be >= 1, got {size}")
+        self.size = int(size)
+        self.obs = torch.zeros(self.size, obs_dim)
+        self.targets = torch.zeros(self.size, act_dim)
+        self.n = 0  # filled
+        self.head = 0  # next row written
+        self.added = 0  # pairs ever added
+
+    def add(self, obs: torch.Tensor, targets: torch.Tensor) -> None:
+        if len(obs) != len(targets):
+            raise ValueError(f"DistillReplay.add: {len(obs)} observations against {len(targets)} targets")
+        k = len(obs)
+        self.added += k
+        if k > self.size:
+            obs, targets, k = obs[-self.size:], targets[-self.size:], self.size
+        if k == 0:
+            return
+        idx = (self.head + torch.arange(k)) % self.size
+        self.obs[idx] = obs
+        self.targets[idx] = targets
+        self.head = int((self.head + k) % self.size)
+        self.n = min(self.size, self.n + k)
+
+    def sample(self, k: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.n == 0:
+            raise ValueError("DistillReplay.sample: the replay is empty")
+        idx = torch.randint(self.n, (k,), generator=generator)
+        return self.obs[idx], self.targets[idx]
+
+    def state_dict(self) -> dict:
+        """The filled rows oldest first (so a resume with another ``replay_size`` keeps the newest)."""
+        order = torch.cat([torch.arange(self.head, self.n), torch.arange(0, self.head)]) if self.n == self.size \
+            else torch.arange(self.n)
+        return {"obs": self.obs[order].clone(), "targets": self.targets[order].clone(), "added": self.added}
+
+    def load_state_dict(self, d: dict) -> None:
+        obs, targets = d["obs"], d["targets"]
+        if obs.shape[1:] != self.obs.shape[1:] or targets.shape[1:] != self.targets.shape[1:] \
+                or len(obs) != len(targets):
+            raise ValueError(f"DistillReplay: a saved replay of observations {tuple(obs.shape)} and targets "
+                             f"{tuple(targets.shape)} does not fit {tuple(self.obs.shape)} / "
+                             f"{tuple(self.targets.shape)} (the observation spec changed)")
+        self.n = self.head = 0
+        added = int(d.get("added", len(obs)))
+        self.add(obs, targets)
+        self.added = added
+
+
 def real_amp_windows(bank: ReferenceBank) -> np.ndarray:
     """Every 10-frame window of the train clips (frame indices into the bank), the AMP's real data."""
     from .amp import window_indices
@@ -213,6 +286,15 @@ class StudentRunner(RunnerBase):
         self.mix_rng = np.random.default_rng(cfg.run.seed + 99)
         self.recent: list[bool] = []
         self.adam_warmup_left = 0
+        if not 0 < cfg.student.prefail_ticks <= cfg.ppo.horizon:
+            raise ValueError(f"student.prefail_ticks {cfg.student.prefail_ticks}: expected 1 .. ppo.horizon "
+                             f"({cfg.ppo.horizon}; a state's label is decided one rollout late)")
+        if cfg.student.replay_size < 0 or not cfg.student.replay_coef >= 0:
+            raise ValueError(f"student.replay_size {cfg.student.replay_size} / replay_coef "
+                             f"{cfg.student.replay_coef}: expected >= 0")
+        self.replay = DistillReplay(cfg.student.replay_size) if cfg.student.replay_size > 0 else None
+        self.replay_gen = torch.Generator().manual_seed(cfg.run.seed + 23)
+        self._prev_rollout: tuple | None = None  # (obs, targets, terminated, done) of the last rollout
         self._resume(resume)
         self.obs = self.env.reset()
         if self.iteration == 0:
@@ -241,6 +323,9 @@ class StudentRunner(RunnerBase):
         }
         if self.amp is not None:
             d["amp"] = self.amp.state_dict()
+        if self.replay is not None:
+            d["replay"] = self.replay.state_dict()
+            d["rng"]["replay"] = self.replay_gen.get_state()
         return slim_checkpoint(d) if slim else d
 
     def save_checkpoint(self) -> dict | None:
@@ -276,6 +361,10 @@ class StudentRunner(RunnerBase):
         self.mix_rng.bit_generator.state = rng["mix"]
         torch.set_rng_state(rng["torch"])
         self.gen.set_state(rng["gen"])
+        if self.replay is not None and "replay" in ck:  # (a slim checkpoint has none: the replay refills)
+            self.replay.load_state_dict(ck["replay"])
+        if "replay" in rng:
+            self.replay_gen.set_state(rng["replay"])
         random.setstate(rng["python"])
         np.random.set_state(rng["np_global"])
         if not self.quiet:
@@ -305,6 +394,9 @@ class StudentRunner(RunnerBase):
         fakes = []
         teacher_share = 0.0
         diverged = 0
+        H, n_env = cfg.ppo.horizon, cfg.env.num_envs
+        term_hist = np.zeros((H, n_env), bool)
+        done_hist = np.zeros((H, n_env), bool)
         for t in range(cfg.ppo.horizon):
             s_obs, c_obs = self._tensors(self.obs)
             a, logp, v = self.ppo.act(s_obs, c_obs, value=not cfg.ppo.batched_values)
@@ -330,6 +422,8 @@ class StudentRunner(RunnerBase):
                                       torch.from_numpy(info["time_outs"]), ts, critic_obs=c_obs,
                                       terminal_critic_obs=tc, mask=torch.from_numpy(~use_teacher))
             self.teacher_targets[t] = torch.from_numpy(t_target.astype(np.float32))
+            term_hist[t] = info["terminated"]
+            done_hist[t] = done
             self.obs = obs
             for k, val in info["terms"].items():
                 terms_sum[k] = terms_sum.get(k, 0.0) + float(val.mean())
@@ -342,10 +436,16 @@ class StudentRunner(RunnerBase):
         roll_c = st.critic_obs.reshape(-1, C_DIM).clone()
         targets = self.teacher_targets.reshape(-1, sk.NUM_HINGES)
         coef = cfg.student.distill_coef if phase == "distill" else cfg.student.ppo_distill_coef
+        replay = self.replay if self.replay is not None and self.replay.n > 0 else None
 
         def aux(idx, mean):
             dl = distill_loss(mean, targets[idx])
-            return coef * dl, {"distill/loss": dl.detach()}
+            if replay is None:
+                return coef * dl, {"distill/loss": dl.detach()}
+            r_obs, r_tgt = replay.sample(len(idx), self.replay_gen)
+            rl = distill_loss(self.model.act_mean(r_obs), r_tgt)
+            return coef * (dl + cfg.student.replay_coef * rl), {"distill/loss": dl.detach(),
+                                                                "distill/replay_loss": rl.detach()}
 
         with self._update_threads():
             self.ppo.compute_returns(last_s, last_c)
@@ -367,6 +467,7 @@ class StudentRunner(RunnerBase):
                         {k: float("nan") for k in ("amp/loss", "amp/d_real", "amp/d_fake", "amp/gp")})
             for g, v in zip(self.amp.opt.param_groups, amp_lrs):
                 g["lr"] = v
+        logs.update(self._prefail_and_replay(roll_s, targets, term_hist, done_hist))
         self.model.obs_norm.update(roll_s)
         self.model.critic_obs_norm.update(roll_c)
         t2 = time.perf_counter()
@@ -376,7 +477,6 @@ class StudentRunner(RunnerBase):
         self.wall += t2 - t0
         self.recent = (self.recent + [e.failed for e in eps])[-400:]
         success = 1.0 - float(np.mean(self.recent)) if self.recent else 0.0
-        H = cfg.ppo.horizon
         row = {"iteration": self.iteration, "steps": self.steps, "wall_s": round(self.wall, 2), "phase": phase,
                "beta": round(beta, 4), "teacher_share": round(teacher_share / H, 4), "adam_warmup": int(warming),
                "steps_per_s": round(n_steps / (t2 - t0), 1), "rollout_s": round(t1 - t0, 3),
@@ -387,11 +487,43 @@ class StudentRunner(RunnerBase):
         row["mem/max_rss_mb"] = max_rss_mb()
         return row
 
+    def _prefail_and_replay(self, obs: torch.Tensor, targets: torch.Tensor, terminated: np.ndarray,
+                            done: np.ndarray) -> dict:
+        """After an update: the last rollout's states labelled pre-failure or not now that this rollout's
+        flags show how their episodes went (``student.prefail_ticks``), their distillation RMSE under the
+        updated policy logged apart, and the states the replay keeps added to it.  This rollout waits for
+        the next iteration."""
+        s = self.cfg.student
+        prev, self._prev_rollout = self._prev_rollout, (obs.clone(), targets.clone(), terminated, done)
+        logs = {"distill/prefail_share": float("nan"), "distill/rmse_prefail_rad": float("nan"),
+                "distill/rmse_other_rad": float("nan")}
+        if self.replay is not None:
+            logs["replay/filled"] = self.replay.n
+        if self.replay is not None and s.replay_all_states:
+            self.replay.add(obs, targets)
+        if prev is None:
+            return logs
+        p_obs, p_tgt, p_term, p_done = prev
+        s2f = steps_to_failure(np.concatenate([p_term, terminated]), np.concatenate([p_done, done]))[:len(p_term)]
+        pre = torch.from_numpy(((s2f >= 0) & (s2f < s.prefail_ticks)).reshape(-1))
+        logs["distill/prefail_share"] = float(pre.float().mean())
+        with torch.no_grad():
+            err = ((OFFSET + SCALE * self.model.act_mean(p_obs) - p_tgt) ** 2).mean(-1)
+        if pre.any():
+            logs["distill/rmse_prefail_rad"] = float(torch.sqrt(err[pre].mean()))
+        if (~pre).any():
+            logs["distill/rmse_other_rad"] = float(torch.sqrt(err[~pre].mean()))
+        if self.replay is not None and not s.replay_all_states:
+            self.replay.add(p_obs[pre], p_tgt[pre])
+            logs["replay/filled"] = self.replay.n
+        return logs
+
 
 def slim_checkpoint(ck: dict) -> dict:
-    """A checkpoint without optimiser states (what is committed beside the bundle)."""
+    """A checkpoint without optimiser states or the distillation replay (what is committed beside the bundle)."""
     ck = dict(ck)
     ck.pop("optim", None)
+    ck.pop("replay", None)
     if "amp" in ck:
         ck["amp"] = {k: v for k, v in ck["amp"].items() if k != "opt"}
     return ck
