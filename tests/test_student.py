@@ -641,7 +641,7 @@ def test_student_config_rejects_unknown_fields():
                             REPO / "configs" / "student_runtime_start.toml", REPO / "configs" / "student_graft_causal.toml",
                             REPO / "configs" / "student_mirror.toml", REPO / "configs" / "student_control.toml",
                             REPO / "configs" / "student_control_warm.toml", REPO / "configs" / "student_anneal.toml",
-                            REPO / "configs" / "student_replay.toml"],
+                            REPO / "configs" / "student_replay.toml", REPO / "configs" / "student_replay_all.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -698,6 +698,13 @@ def test_student_configs_load(path):
             for k in ("replay_size", "replay_coef", "prefail_ticks"):
                 d["student"].pop(k)
         assert rep == w
+    if path.stem == "student_replay_all":  # the replay of every visited state: only that, its size and folder
+        rep = load_config(REPO / "configs" / "student_replay.toml", cls=StudentConfig).to_dict()
+        every = cfg.to_dict()
+        assert every["student"].pop("replay_all_states") and not rep["student"].pop("replay_all_states")
+        assert every["student"].pop("replay_size") > rep["student"].pop("replay_size")
+        assert every["run"].pop("out_dir") == "runs/student_replay_all" and rep["run"].pop("out_dir")
+        assert every == rep
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
