@@ -37,7 +37,8 @@ def plot_training_log(log: str | Path, out: str | Path | None = None) -> Path:
         ("throughput (steps/s)", ["steps_per_s"]),
     ]
     if "distill/rmse_rad" in c:  # the student's log
-        panels[2] = ("distillation: rmse to the teacher (rad), β", ["distill/rmse_rad", "beta", "episode/success"])
+        panels[2] = ("distillation: rmse to the teacher (rad), β", ["distill/rmse_rad", "distill/rmse_prefail_rad",
+                     "distill/rmse_other_rad", "beta", "episode/success"])
         panels[3] = ("AMP discriminator", ["amp/d_real", "amp/d_fake"])
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
     for ax, (title, keys) in zip(axes.ravel(), panels):
