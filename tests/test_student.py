@@ -641,7 +641,8 @@ def test_student_config_rejects_unknown_fields():
                             REPO / "configs" / "student_runtime_start.toml", REPO / "configs" / "student_graft_causal.toml",
                             REPO / "configs" / "student_mirror.toml", REPO / "configs" / "student_control.toml",
                             REPO / "configs" / "student_control_warm.toml", REPO / "configs" / "student_anneal.toml",
-                            REPO / "configs" / "student_replay.toml", REPO / "configs" / "student_replay_all.toml"],
+                            REPO / "configs" / "student_replay.toml", REPO / "configs" / "student_replay_all.toml",
+                            REPO / "configs" / "student_replay_x4.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -705,6 +706,12 @@ def test_student_configs_load(path):
         assert every["student"].pop("replay_size") > rep["student"].pop("replay_size")
         assert every["run"].pop("out_dir") == "runs/student_replay_all" and rep["run"].pop("out_dir")
         assert every == rep
+    if path.stem == "student_replay_x4":  # the replay weighted 4 x: only that and its folder
+        rep = load_config(REPO / "configs" / "student_replay.toml", cls=StudentConfig).to_dict()
+        x4 = cfg.to_dict()
+        assert x4["student"].pop("replay_coef") == 4 * rep["student"].pop("replay_coef")
+        assert x4["run"].pop("out_dir") == "runs/student_replay_x4" and rep["run"].pop("out_dir")
+        assert x4 == rep
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
