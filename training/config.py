@@ -364,7 +364,8 @@ class StudentSettings:
     prefail_ticks: int = 30
     """A visited state is *pre-failure* when its episode ends in a failure (``ImitationEnv``'s termination:
     a fall or the body ``termination_distance`` off the reference) within this many control ticks of it
-    (``steps_to_failure``; decided one rollout late, so at most ``ppo.horizon``).  The log's
+    (``steps_to_failure``; decided one rollout late, so at most ``ppo.horizon``; the rollout before a resume is not
+    checkpointed, so its states go unlabelled).  The log's
     ``distill/rmse_prefail_rad`` and ``distill/prefail_share``; the states ``replay_size`` keeps."""
     replay_size: int = 0
     """Distillation replay (``DistillReplay``): keep up to this many (student observation, teacher target)
