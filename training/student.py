@@ -92,9 +92,14 @@ def _stream_noise(delay_ticks) -> "Noise":
     return delayed_noise(delay_ticks, "student.stream_delay_ticks")
 
 
+def distill_sq_error(mean: torch.Tensor, teacher_target: torch.Tensor) -> torch.Tensor:
+    """(offset + scale · μ − target)² per sample and hinge (rad²): the student's absolute target against the teacher's."""
+    return (OFFSET + SCALE * mean - teacher_target) ** 2
+
+
 def distill_loss(mean: torch.Tensor, teacher_target: torch.Tensor) -> torch.Tensor:
-    """mean over hinges and samples of (offset + scale · μ − target)² (rad²)."""
-    return ((OFFSET + SCALE * mean - teacher_target) ** 2).mean()
+    """mean over hinges and samples of :func:`distill_sq_error` (rad²)."""
+    return distill_sq_error(mean, teacher_target).mean()
 
 
 def steps_to_failure(terminated: np.ndarray, done: np.ndarray) -> np.ndarray:
@@ -508,7 +513,7 @@ class StudentRunner(RunnerBase):
         pre = torch.from_numpy(((s2f >= 0) & (s2f < s.prefail_ticks)).reshape(-1))
         logs["distill/prefail_share"] = float(pre.float().mean())
         with torch.no_grad():
-            err = ((OFFSET + SCALE * self.model.act_mean(p_obs) - p_tgt) ** 2).mean(-1)
+            err = distill_sq_error(self.model.act_mean(p_obs), p_tgt).mean(-1)
         if pre.any():
             logs["distill/rmse_prefail_rad"] = float(torch.sqrt(err[pre].mean()))
         if (~pre).any():
