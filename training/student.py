@@ -502,24 +502,23 @@ class StudentRunner(RunnerBase):
         prev, self._prev_rollout = self._prev_rollout, (obs.clone(), targets.clone(), terminated, done)
         logs = {"distill/prefail_share": float("nan"), "distill/rmse_prefail_rad": float("nan"),
                 "distill/rmse_other_rad": float("nan")}
+        if prev is not None:
+            p_obs, p_tgt, p_term, p_done = prev
+            s2f = steps_to_failure(np.concatenate([p_term, terminated]),
+                                   np.concatenate([p_done, done]))[:len(p_term)]
+            pre = torch.from_numpy(((s2f >= 0) & (s2f < s.prefail_ticks)).reshape(-1))
+            logs["distill/prefail_share"] = float(pre.float().mean())
+            with torch.no_grad():
+                err = distill_sq_error(self.model.act_mean(p_obs), p_tgt).mean(-1)
+            if pre.any():
+                logs["distill/rmse_prefail_rad"] = float(torch.sqrt(err[pre].mean()))
+            if (~pre).any():
+                logs["distill/rmse_other_rad"] = float(torch.sqrt(err[~pre].mean()))
+            if self.replay is not None and not s.replay_all_states:
+                self.replay.add(p_obs[pre], p_tgt[pre])
         if self.replay is not None:
-            logs["replay/filled"] = self.replay.n
-        if self.replay is not None and s.replay_all_states:
-            self.replay.add(obs, targets)
-        if prev is None:
-            return logs
-        p_obs, p_tgt, p_term, p_done = prev
-        s2f = steps_to_failure(np.concatenate([p_term, terminated]), np.concatenate([p_done, done]))[:len(p_term)]
-        pre = torch.from_numpy(((s2f >= 0) & (s2f < s.prefail_ticks)).reshape(-1))
-        logs["distill/prefail_share"] = float(pre.float().mean())
-        with torch.no_grad():
-            err = distill_sq_error(self.model.act_mean(p_obs), p_tgt).mean(-1)
-        if pre.any():
-            logs["distill/rmse_prefail_rad"] = float(torch.sqrt(err[pre].mean()))
-        if (~pre).any():
-            logs["distill/rmse_other_rad"] = float(torch.sqrt(err[~pre].mean()))
-        if self.replay is not None and not s.replay_all_states:
-            self.replay.add(p_obs[pre], p_tgt[pre])
+            if s.replay_all_states:
+                self.replay.add(obs, targets)
             logs["replay/filled"] = self.replay.n
         return logs
 
