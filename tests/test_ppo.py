@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from physhmr.training.config import PPOConfig  # noqa: E402
-from physhmr.training.ppo import PPO, ActorCritic, RunningNorm, compute_gae  # noqa: E402
+from physhmr.training.ppo import PPO, ActorCritic, RunningNorm, compute_gae, mlp, mlp_widths, widen_mlp_state  # noqa: E402
 
 
 def test_gae_hand_computed():
@@ -194,3 +194,34 @@ def test_fused_adam_survives_an_old_checkpoint_and_matches_plain_adam():
     for a, b in zip(ref.parameters(), net.parameters()):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
         assert not torch.equal(a, torch.zeros_like(a))
+
+
+def test_widening_an_mlp_keeps_its_function_and_lets_the_new_units_learn():
+    torch.manual_seed(0)
+    net = mlp(7, [5, 3], 4)
+    with torch.no_grad():  # (a trained-looking output layer: the default init's would hide nothing)
+        net[-1].weight.normal_(0.0, 1.0)
+    state = {f"actor.{k}": v for k, v in net.state_dict().items()}
+    assert mlp_widths(state, "actor.") == [5, 3]
+    wide = widen_mlp_state(state, "actor.", [9, 6], torch.Generator().manual_seed(1))
+    assert mlp_widths(wide, "actor.") == [9, 6] and state["actor.0.weight"].shape == (5, 7)  # the input is kept
+    big = mlp(7, [9, 6], 4)
+    big.load_state_dict({k[len("actor."):]: v for k, v in wide.items()})
+    x = torch.randn(32, 7) * 3
+    torch.testing.assert_close(big(x), net(x), rtol=0, atol=1e-6)
+    # the new units compute something (their incoming weights are drawn) ...
+    assert float(wide["actor.0.weight"][5:].abs().min()) > 0 and float(wide["actor.2.weight"][3:].abs().min()) > 0
+    # ... and feed nothing yet: new -> old and new -> output are zero, old -> old is the stored net's
+    assert not wide["actor.2.weight"][:3, 5:].any() and not wide["actor.4.weight"][:, 3:].any()
+    torch.testing.assert_close(wide["actor.2.weight"][:3, :5], state["actor.2.weight"], rtol=0, atol=0)
+    # one gradient step reaches the zero weights, so the wider net departs from the narrow one
+    loss = big(x).pow(2).mean()
+    loss.backward()
+    assert float(big[4].weight.grad[:, 3:].abs().sum()) > 0 and float(big[2].weight.grad[:3, 5:].abs().sum()) > 0
+    # other keys pass through untouched; narrowing or another depth is refused by name
+    extra = dict(state, **{"critic.0.weight": torch.ones(2, 2)})
+    assert widen_mlp_state(extra, "actor.", [5, 3])["critic.0.weight"] is extra["critic.0.weight"]
+    with pytest.raises(ValueError, match=r"actor: cannot narrow hidden layers \[5, 3\] to \[4, 3\]"):
+        widen_mlp_state(state, "actor.", [4, 3])
+    with pytest.raises(ValueError, match="depth must stay 2"):
+        widen_mlp_state(state, "actor.", [8, 8, 8])

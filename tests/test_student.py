@@ -642,7 +642,8 @@ def test_student_config_rejects_unknown_fields():
                             REPO / "configs" / "student_mirror.toml", REPO / "configs" / "student_control.toml",
                             REPO / "configs" / "student_control_warm.toml", REPO / "configs" / "student_anneal.toml",
                             REPO / "configs" / "student_replay.toml", REPO / "configs" / "student_replay_all.toml",
-                            REPO / "configs" / "student_replay_x4.toml"],
+                            REPO / "configs" / "student_replay_x4.toml", REPO / "configs" / "student_wide.toml",
+                            REPO / "configs" / "student_wider.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -712,6 +713,17 @@ def test_student_configs_load(path):
         assert x4["student"].pop("replay_coef") == 4 * rep["student"].pop("replay_coef")
         assert x4["run"].pop("out_dir") == "runs/student_replay_x4" and rep["run"].pop("out_dir")
         assert x4 == rep
+    if path.stem in ("student_wide", "student_wider"):  # the warm control with a wider actor: only that, its stop, folder
+        warm = load_config(REPO / "configs" / "student_control_warm.toml", cls=StudentConfig).to_dict()
+        wide = cfg.to_dict()
+        factor = 2 if path.stem == "student_wide" else 4
+        assert wide["ppo"].pop("actor_hidden") == [factor * h for h in warm["ppo"].pop("actor_hidden")]
+        assert wide["student"].pop("widen_actor") and not warm["student"].pop("widen_actor")
+        assert wide["run"].pop("out_dir") == f"runs/{path.stem}" and wide["run"].pop("keep_checkpoints")
+        assert wide["run"].pop("total_steps") == 49_160_192
+        for k in ("out_dir", "keep_checkpoints", "total_steps"):
+            warm["run"].pop(k)
+        assert wide == warm
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
@@ -829,6 +841,43 @@ def test_resume_from_a_slim_checkpoint_estimates_adams_moments_before_moving_a_w
     r2.save_checkpoint()
     r3 = StudentRunner(cfg2, resume=True, clips=clips(), quiet=True)
     assert r3.adam_warmup_left == 0 and adam_steps(r3.ppo.opt) == [3 * per_iter]
+
+
+def test_resume_widens_the_actor_when_asked_and_acts_as_before(tmp_path):
+    from physhmr.training.student import StudentRunner
+
+    teacher = make_teacher_checkpoint(tmp_path / "t.pt")
+    r = StudentRunner(tiny_cfg(tmp_path, teacher, distill_iters=3, beta_decay_iters=2), clips=clips(), quiet=True)
+    for _ in range(3):
+        r.iterate()
+    slim = r.save_slim(tmp_path / "seed" / "checkpoint.pt")
+    x = torch.randn(16, obs_spec.STUDENT.size) * 2
+    with torch.no_grad():
+        a0 = r.model.act_mean(x)
+
+    def cfg_wide(out: str, **student):
+        c = tiny_cfg(tmp_path, teacher, distill_iters=10, beta_decay_iters=2, adam_warmup_iters=1, **student)
+        c.ppo.actor_hidden = [96]
+        c.run.out_dir, c.run.seed_checkpoint = str(tmp_path / out), str(slim)
+        return c
+
+    with pytest.raises(ValueError, match=r"actor has hidden layers \[64\], the config's ppo.actor_hidden is \[96\] "
+                                         r"\(set student.widen_actor"):
+        StudentRunner(cfg_wide("refused"), resume=True, clips=clips(), quiet=True)
+    c = cfg_wide("wide", widen_actor=True)
+    r2 = StudentRunner(c, resume=True, clips=clips(), quiet=True)
+    assert r2.iteration == 3 and r2.adam_warmup_left == 1 and r2.model.actor[0].weight.shape == (96, r2.model.actor[0].weight.shape[1])
+    with torch.no_grad():
+        torch.testing.assert_close(r2.model.act_mean(x), a0, rtol=0, atol=1e-5)  # widened, the same actions
+    for _ in range(2):
+        r2.iterate()
+    with torch.no_grad():
+        assert not torch.allclose(r2.model.act_mean(x), a0, atol=1e-5)  # and it trains
+    r2.save_checkpoint()
+    r3 = StudentRunner(c, resume=True, clips=clips(), quiet=True)  # its own checkpoint is wide: loaded as it is
+    assert r3.adam_warmup_left == 0 and r3.ppo.opt.state and r3.iteration == 5
+    with torch.no_grad():
+        torch.testing.assert_close(r3.model.act_mean(x), r2.model.act_mean(x), rtol=0, atol=0)
 
 
 def test_ppo_lr_anneal_is_linear_between_its_steps_and_checked():

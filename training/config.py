@@ -379,6 +379,12 @@ class StudentSettings:
     replay_coef: float = 0.5
     """Weight of the replayed states' distillation loss relative to the rollout's own (both times the
     phase's distillation coefficient)."""
+    widen_actor: bool = False
+    """On a resume from a checkpoint whose actor is narrower than ``ppo.actor_hidden`` (the same depth): widen
+    it so that it computes the same actions (``ppo.widen_mlp_state``: the new units' outgoing weights start at
+    zero) and go on training the wider actor; Adam restarts as from a slim checkpoint (``adam_warmup_iters``).
+    The capacity test of session 31: is the student's error near a failure its actor's size?  False: a
+    checkpoint of another shape is an error naming both."""
 
 
 @dataclass

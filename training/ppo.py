@@ -94,6 +94,48 @@ def mlp(inp: int, hidden: list[int], out: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def mlp_widths(state: dict, prefix: str) -> list[int]:
+    """The hidden widths of the :func:`mlp` stored under ``prefix`` (e.g. ``"actor."``) in a state dict."""
+    ws = sorted((int(k[len(prefix):].split(".")[0]), v) for k, v in state.items()
+                if k.startswith(prefix) and k.endswith(".weight"))
+    return [int(w.shape[0]) for _, w in ws[:-1]]
+
+
+def widen_mlp_state(state: dict, prefix: str, hidden: list[int], gen: torch.Generator | None = None) -> dict:
+    """A copy of ``state`` whose :func:`mlp` under ``prefix`` has the hidden widths ``hidden`` (each >= the
+    stored one, the same depth) and computes exactly the same function (from session 31).
+
+    Each layer's new units get incoming weights drawn as :class:`torch.nn.Linear` draws them (uniform in
+    ±1/sqrt(fan_in)) and a zero bias; every weight from a new unit into an old unit or into the output is zero.
+    So the old units see what they saw and the output is unchanged, while the gradient reaches the zero weights
+    at once (the new units' activations are not zero) and through them the new units' own.
+    """
+    old = mlp_widths(state, prefix)
+    if len(old) != len(hidden):
+        raise ValueError(f"{prefix.rstrip('.')}: cannot widen hidden layers {old} to {list(hidden)} "
+                         f"(the depth must stay {len(old)})")
+    if any(h < o for h, o in zip(hidden, old)):
+        raise ValueError(f"{prefix.rstrip('.')}: cannot narrow hidden layers {old} to {list(hidden)}")
+    out = dict(state)
+    idx = sorted(int(k[len(prefix):].split(".")[0]) for k in state
+                 if k.startswith(prefix) and k.endswith(".weight"))
+    n_in = int(state[f"{prefix}{idx[0]}.weight"].shape[1])
+    widths_in = [n_in] + list(hidden)
+    for layer, i in enumerate(idx):
+        w, b = state[f"{prefix}{i}.weight"], state[f"{prefix}{i}.bias"]
+        o_rows, o_cols = w.shape
+        rows = hidden[layer] if layer < len(hidden) else o_rows
+        cols = widths_in[layer]
+        bound = 1.0 / float(np.sqrt(cols))
+        nw = torch.zeros(rows, cols, dtype=w.dtype)
+        nw[o_rows:] = (torch.rand(rows - o_rows, cols, generator=gen, dtype=w.dtype) * 2.0 - 1.0) * bound
+        nw[:o_rows, :o_cols] = w  # the old units' weights; [:o_rows, o_cols:] (new -> old) stays zero
+        nb = torch.zeros(rows, dtype=b.dtype)
+        nb[:o_rows] = b
+        out[f"{prefix}{i}.weight"], out[f"{prefix}{i}.bias"] = nw, nb
+    return out
+
+
 class ActorCritic(nn.Module):
     """Gaussian actor with fixed log-std and a value critic, sharing one observation normaliser."""
 

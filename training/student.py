@@ -33,7 +33,7 @@ import torch
 from physhmr.sim import obs_spec, skeleton as sk
 
 from .config import StudentConfig, load_config, parse_overrides
-from .ppo import PPO, ActorCritic, load_adam_state
+from .ppo import PPO, ActorCritic, load_adam_state, mlp_widths, widen_mlp_state
 from .reference import ReferenceBank
 from .runner import RunnerBase, load_training_clips, max_rss_mb, read_checkpoint, resolve, rollout_columns, save_atomic
 from .student_env import StudentEnv, Teacher, student_targets
@@ -344,10 +344,10 @@ class StudentRunner(RunnerBase):
 
     def load_checkpoint(self) -> None:
         ck = self._load_checkpoint_file()
-        self.model.load_state_dict(ck["model"])
-        if "optim" in ck:
+        widened = self._load_model(ck)
+        if "optim" in ck and not widened:
             load_adam_state(self.ppo.opt, ck["optim"])
-        else:  # a slim checkpoint: Adam restarts; its moments are estimated before it moves a weight
+        else:  # a slim (or widened) checkpoint: Adam restarts; its moments are estimated before it moves a weight
             self.adam_warmup_left = self.cfg.student.adam_warmup_iters
         self.ppo.lr = ck.get("lr", self.ppo.lr)
         for g in self.ppo.opt.param_groups:
@@ -374,6 +374,24 @@ class StudentRunner(RunnerBase):
         np.random.set_state(rng["np_global"])
         if not self.quiet:
             print(f"resumed {self.checkpoint_path}: iteration {self.iteration}, {self.steps:,} steps")
+
+    def _load_model(self, ck: dict) -> bool:
+        """Load the checkpoint's weights; widen its actor first when ``student.widen_actor`` and it is narrower
+        than ``ppo.actor_hidden``.  Returns whether it was widened."""
+        state = ck["model"]
+        stored, wanted = mlp_widths(state, "actor."), list(self.cfg.ppo.actor_hidden)
+        widened = False
+        if stored != wanted:
+            if not self.cfg.student.widen_actor:
+                raise ValueError(f"{self.checkpoint_path}: its actor has hidden layers {stored}, the config's "
+                                 f"ppo.actor_hidden is {wanted} (set student.widen_actor = true to widen it)")
+            gen = torch.Generator().manual_seed(int(self.cfg.run.seed) + 31)
+            state = widen_mlp_state(state, "actor.", wanted, gen)
+            widened = True
+            if not self.quiet:
+                print(f"widened the actor {stored} -> {wanted} (the same actions; Adam restarts)")
+        self.model.load_state_dict(state)
+        return widened
 
     # --------------------------------------------------------------- loop
     def iterate(self) -> dict:
