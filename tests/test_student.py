@@ -643,7 +643,7 @@ def test_student_config_rejects_unknown_fields():
                             REPO / "configs" / "student_control_warm.toml", REPO / "configs" / "student_anneal.toml",
                             REPO / "configs" / "student_replay.toml", REPO / "configs" / "student_replay_all.toml",
                             REPO / "configs" / "student_replay_x4.toml", REPO / "configs" / "student_wide.toml",
-                            REPO / "configs" / "student_wider.toml"],
+                            REPO / "configs" / "student_wider.toml", REPO / "configs" / "student_all.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -724,6 +724,17 @@ def test_student_configs_load(path):
         for k in ("out_dir", "keep_checkpoints", "total_steps"):
             warm["run"].pop(k)
         assert wide == warm
+    if path.stem == "student_all":  # the warm control on every train clip: only the filter, its stop, folder, resume point
+        warm = load_config(REPO / "configs" / "student_control_warm.toml", cls=StudentConfig).to_dict()
+        every = cfg.to_dict()
+        assert every["run"].pop("clip_filter") == [] and "walk" in warm["run"].pop("clip_filter")
+        assert every["run"].pop("out_dir") == "runs/student_all" and every["run"].pop("keep_checkpoints")
+        assert every["run"].pop("total_steps") > 50_000_000
+        seed = every["run"].pop("seed_checkpoint")
+        assert (REPO / seed).is_file(), seed  # its committed resume point
+        for k in ("out_dir", "keep_checkpoints", "total_steps", "seed_checkpoint"):
+            warm["run"].pop(k)
+        assert every == warm
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
