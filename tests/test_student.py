@@ -3,6 +3,7 @@ energy, export and the runtime's default bundle."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -1071,6 +1072,21 @@ def test_committed_default_bundle_is_the_runtimes_default():
     assert t.shape == (sk.NUM_HINGES,) and np.isfinite(t).all()
     assert p.bundle.manifest["data"]["licence"] == "CC BY-NC 4.0" and p.bundle.manifest["training"]["steps"] > 0
     assert (DEFAULT_STUDENT / "checkpoint.pt").stat().st_size < 20e6
+
+
+@pytest.mark.parametrize("folder", sorted(p.parent for p in (REPO / "policies").glob("*/manifest.json")
+                                           if json.loads(p.read_text()).get("kind") == "student"), ids=lambda p: p.name)
+def test_every_committed_student_bundle_loads_runs_and_carries_the_licence(folder):
+    from physhmr.runtime.stages import StudentPolicy
+
+    p = StudentPolicy(folder)
+    t = p.targets_from_obs(np.zeros((1, obs_spec.STUDENT.size), np.float32))
+    assert t.shape == (sk.NUM_HINGES,) and np.isfinite(t).all()
+    assert p.bundle.manifest["data"]["licence"] == "CC BY-NC 4.0" and p.bundle.manifest["training"]["steps"] > 0
+    assert "CC BY-NC 4.0" in (folder / "README.md").read_text()
+    ck = folder / "checkpoint.pt"
+    assert ck.is_file() and ck.stat().st_size < 20e6  # the slim resume point, not a full one
+    assert "optim" not in torch.load(ck, map_location="cpu", weights_only=False)
 
 
 # ----------------------------------------------------------------------------- distillation replay

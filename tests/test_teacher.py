@@ -610,3 +610,23 @@ def test_content_weight_multiplies_the_sampling_weight_by_content_prefix():
             content_multipliers(b, {"walk-back": bad})
     with pytest.raises(ValueError, match="env.content_weight: expected a table"):
         content_multipliers(b, 3.0)
+
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("teacher*.toml")), ids=lambda p: p.stem)
+def test_teacher_configs_load(path):
+    from physhmr.training.config import TeacherConfig
+
+    cfg = load_config(path, cls=TeacherConfig)
+    assert cfg.run.out_dir.startswith("runs/") and cfg.env.num_envs > 0
+    if path.stem == "teacher_run":  # the graft teacher with the runs and dashes drawn 4 x: only that and its folder
+        graft = load_config(CONFIGS / "teacher_graft.toml", cls=TeacherConfig).to_dict()
+        run = cfg.to_dict()
+        assert run["env"].pop("content_weight") == {"run": 4.0, "dash": 4.0} and graft["env"].pop("content_weight") == {}
+        assert run["run"].pop("out_dir") == "runs/teacher_run" and graft["run"].pop("out_dir") == "runs/teacher_graft"
+        seed = run["run"].pop("seed_checkpoint")
+        assert (CONFIGS.parent / seed).is_file(), seed
+        graft["run"].pop("seed_checkpoint")
+        assert run == graft
