@@ -644,7 +644,8 @@ def test_student_config_rejects_unknown_fields():
                             REPO / "configs" / "student_control_warm.toml", REPO / "configs" / "student_anneal.toml",
                             REPO / "configs" / "student_replay.toml", REPO / "configs" / "student_replay_all.toml",
                             REPO / "configs" / "student_replay_x4.toml", REPO / "configs" / "student_wide.toml",
-                            REPO / "configs" / "student_wider.toml", REPO / "configs" / "student_all.toml"],
+                            REPO / "configs" / "student_wider.toml", REPO / "configs" / "student_all.toml",
+                            REPO / "configs" / "student_all_run.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -736,6 +737,14 @@ def test_student_configs_load(path):
         for k in ("out_dir", "keep_checkpoints", "total_steps", "seed_checkpoint"):
             warm["run"].pop(k)
         assert every == warm
+    if path.stem == "student_all_run":  # the all-clip student re-pointed at the teacher that runs: only that, its folder
+        every = load_config(REPO / "configs" / "student_all.toml", cls=StudentConfig).to_dict()
+        run = cfg.to_dict()
+        assert run["student"].pop("teacher_checkpoint") == "policies/teacher_run/checkpoint.pt"
+        assert every["student"].pop("teacher_checkpoint") == "policies/teacher_graft/checkpoint.pt"
+        assert (REPO / cfg.student.teacher_checkpoint).is_file()  # the committed teacher
+        assert run["run"].pop("out_dir") == "runs/student_all_run" and every["run"].pop("out_dir") == "runs/student_all"
+        assert run == every
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0

@@ -626,7 +626,25 @@ def test_teacher_configs_load(path):
         run = cfg.to_dict()
         assert run["env"].pop("content_weight") == {"run": 4.0, "dash": 4.0} and graft["env"].pop("content_weight") == {}
         assert run["run"].pop("out_dir") == "runs/teacher_run" and graft["run"].pop("out_dir") == "runs/teacher_graft"
+        assert run["run"].pop("total_steps") == 150_000_000 and graft["run"].pop("total_steps") == 130_000_000
         seed = run["run"].pop("seed_checkpoint")
         assert (CONFIGS.parent / seed).is_file(), seed
         graft["run"].pop("seed_checkpoint")
         assert run == graft
+
+
+@pytest.mark.parametrize("folder", sorted(p.parent for p in (CONFIGS.parent / "policies").glob("*/manifest.json")
+                                           if '"kind": "teacher"' in p.read_text()), ids=lambda p: p.name)
+def test_every_committed_teacher_bundle_loads_acts_resumes_and_carries_the_licence(folder):
+    import torch
+    from physhmr.runtime.stages import TeacherPolicy
+
+    p = TeacherPolicy(folder)
+    a = p.session.run(None, {p.input_name: np.zeros((1, obs_spec.TEACHER.size), np.float32)})[0]
+    assert a.shape == (1, len(p.bundle.manifest["action"]["scale"])) == (1, 69) and np.isfinite(a).all()
+    man = p.bundle.manifest
+    assert man["data"]["licence"] == "CC BY-NC 4.0" and man["training"]["steps"] > 0
+    assert "CC BY-NC 4.0" in (folder / "README.md").read_text()
+    ck = torch.load(folder / "checkpoint.pt", map_location="cpu", weights_only=False)  # the resume point
+    assert {"model", "optim", "steps", "fail_ema", "clip_names"} <= set(ck)
+    assert ck["steps"] >= man["training"]["steps"] and len(ck["fail_ema"]) == len(ck["clip_names"])
