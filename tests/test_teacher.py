@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -634,7 +635,7 @@ def test_teacher_configs_load(path):
 
 
 @pytest.mark.parametrize("folder", sorted(p.parent for p in (CONFIGS.parent / "policies").glob("*/manifest.json")
-                                           if '"kind": "teacher"' in p.read_text()), ids=lambda p: p.name)
+                                           if json.loads(p.read_text()).get("kind") == "teacher"), ids=lambda p: p.name)
 def test_every_committed_teacher_bundle_loads_acts_resumes_and_carries_the_licence(folder):
     import torch
     from physhmr.runtime.stages import TeacherPolicy
