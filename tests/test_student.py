@@ -645,7 +645,7 @@ def test_student_config_rejects_unknown_fields():
                             REPO / "configs" / "student_replay.toml", REPO / "configs" / "student_replay_all.toml",
                             REPO / "configs" / "student_replay_x4.toml", REPO / "configs" / "student_wide.toml",
                             REPO / "configs" / "student_wider.toml", REPO / "configs" / "student_all.toml",
-                            REPO / "configs" / "student_all_run.toml"],
+                            REPO / "configs" / "student_all_run.toml", REPO / "configs" / "student_walk_run.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -745,6 +745,15 @@ def test_student_configs_load(path):
         assert (REPO / cfg.student.teacher_checkpoint).is_file()  # the committed teacher
         assert run["run"].pop("out_dir") == "runs/student_all_run" and every["run"].pop("out_dir") == "runs/student_all"
         assert run == every
+    if path.stem == "student_walk_run":  # the warm control distilled from the teacher that runs: only that, folder, snapshots
+        warm = load_config(REPO / "configs" / "student_control_warm.toml", cls=StudentConfig).to_dict()
+        walk = cfg.to_dict()
+        assert walk["student"].pop("teacher_checkpoint") == "policies/teacher_run/checkpoint.pt"
+        assert warm["student"].pop("teacher_checkpoint") == "policies/teacher_graft/checkpoint.pt"
+        assert walk["run"].pop("out_dir") == "runs/student_walk_run" and walk["run"].pop("keep_checkpoints")
+        for k in ("out_dir", "keep_checkpoints"):
+            warm["run"].pop(k)
+        assert walk == warm
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
