@@ -751,7 +751,9 @@ def test_student_configs_load(path):
         assert walk["student"].pop("teacher_checkpoint") == "policies/teacher_run/checkpoint.pt"
         assert warm["student"].pop("teacher_checkpoint") == "policies/teacher_graft/checkpoint.pt"
         assert walk["run"].pop("out_dir") == "runs/student_walk_run" and walk["run"].pop("keep_checkpoints")
-        for k in ("out_dir", "keep_checkpoints"):
+        seed = walk["run"].pop("seed_checkpoint")
+        assert seed == "policies/student_walk_run/checkpoint.pt" and (REPO / seed).is_file()  # its committed resume point
+        for k in ("out_dir", "keep_checkpoints", "seed_checkpoint"):
             warm["run"].pop(k)
         assert walk == warm
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
