@@ -109,6 +109,22 @@ def test_several_camera_seeds_pool_one_run_per_clip_and_seed(tmp_path):
     assert "Wilson" in (tmp_path / "table.md").read_text()
 
 
+def test_camera_by_window_makes_a_windows_run_independent_of_the_selection():
+    walk = ("walk@0", procedural.walk(60 / 30.0).slice(0, 60))
+    wave = ("wave@0", procedural.wave(60 / 30.0).slice(0, 60))
+    ctx = B.Context(30.0, None, None)
+
+    def kin(rows, name):
+        return next(r["mpjpe"] for r in rows if r["method"] == "kin-ik" and r["clip"] == name)
+
+    alone, _ = B.run_synthetic([walk], ["kin-ik"], ctx, camera_seed=7, noise=Noise(), camera_by_window=True)
+    second, _ = B.run_synthetic([wave, walk], ["kin-ik"], ctx, camera_seed=7, noise=Noise(), camera_by_window=True)
+    assert kin(second, "walk@0") == pytest.approx(kin(alone, "walk@0"), rel=0, abs=1e-9)
+    by_index, _ = B.run_synthetic([wave, walk], ["kin-ik"], ctx, camera_seed=7, noise=Noise())
+    assert kin(by_index, "walk@0") != pytest.approx(kin(alone, "walk@0"), rel=0, abs=1e-9)  # the index's draw differs
+    assert B.window_seed("walk@0") == B.window_seed("walk@0") != B.window_seed("walk@100")
+
+
 def test_harness_sim_uses_the_runtimes_early_fall_test():
     from types import SimpleNamespace
 

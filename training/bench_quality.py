@@ -162,11 +162,22 @@ def test_clips(library: Path, split_file: Path, clip_len: int = 100, max_clips: 
     return [(name, c.slice(s, s + clip_len)) for name, c, s in out]
 
 
-def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int | Sequence[int] = CAMERA_SEED, noise=None):
+def window_seed(name: str) -> int:
+    """A stable 32-bit number of a window's name (``clip@start``): its camera under ``camera_by_window``."""
+    import zlib
+
+    return zlib.crc32(name.encode("utf-8"))
+
+
+def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int | Sequence[int] = CAMERA_SEED, noise=None,
+                  camera_by_window: bool = False):
     """Per clip and method the metric dict; the gt row is always included.  ``camera_seed``: one seed, or
     several (each clip is then run once per seed, under another camera and detector noise, and named
     ``clip#seed``): the physics rows' falls are chaotic -- a small change re-rolls which clips fall -- so
-    comparing two policies needs more trials than one camera per clip gives."""
+    comparing two policies needs more trials than one camera per clip gives.  Each run's camera and noise are
+    drawn from ``[seed, i]``, ``i`` the clip's index in ``clips`` (every published row), so one window gets
+    another camera in another selection; ``camera_by_window`` draws them from ``[seed, window_seed(name)]``
+    instead: a window's run is then the same in any selection (``--contents walk`` and the whole split agree)."""
     from tqdm import tqdm
 
     from .synthetic import Noise, make_stream
@@ -181,7 +192,7 @@ def run_synthetic(clips, methods: list[str], ctx: Context, camera_seed: int | Se
     timing = {m: 0.0 for m in methods}
     trials = [(seed, i, name, clip) for seed in seeds for i, (name, clip) in enumerate(clips)]
     for seed, i, name, clip in tqdm(trials, desc="bench quality", unit="clip"):
-        rng = np.random.default_rng([seed, i])
+        rng = np.random.default_rng([seed, window_seed(name) if camera_by_window else i])
         if len(seeds) > 1:
             name = f"{name}#{seed}"
         st = make_stream(clip, rng, noise=noise, name=name)
@@ -529,10 +540,12 @@ def _run_cli(args) -> int:
             noise = delayed_noise(args.delay_ticks.split(","), "--delay-ticks", lo_min=0)  # the runtime is causal
         except ValueError as exc:
             raise SystemExit(str(exc))
-    rows, ms = run_synthetic(clips, methods, ctx, seeds, noise=noise)
+    rows, ms = run_synthetic(clips, methods, ctx, seeds, noise=noise, camera_by_window=args.camera_by_window)
     summary = summarise(rows)
     subset = f" ({','.join(contents)})" if contents else ""
     what = f"camera seed {seeds[0]}" if len(seeds) == 1 else f"camera seeds {','.join(map(str, seeds))} ({len(seeds) * len(clips)} runs)"
+    if args.camera_by_window:
+        what += "; each window's camera drawn by its name (--camera-by-window: the same in any selection)"
     if args.placement != "kin":
         what += "; physics rows placed in the clip's TRUE state (a diagnostic, not the runtime)"
     if args.exact_keypoints:
@@ -782,6 +795,10 @@ def register(sub) -> None:
     q.add_argument("--camera-seed", default=str(CAMERA_SEED),
                    help="camera / noise seed, or a comma list: each clip runs once per seed, pooled (physics rows' "
                         "falls are chaotic; compare policies over several seeds)")
+    q.add_argument("--camera-by-window", action="store_true",
+                   help="draw each run's camera and noise from its window's name instead of its index in the "
+                        "selection, so a window runs the same under any --contents / --max-clips (the published "
+                        "rows use the index)")
     q.add_argument("--contents", default=None, help="comma list of content prefixes to keep (e.g. walk)")
     q.add_argument("--encoder", default=None, help=f"encoder bundle folder (default {DEFAULT_ENCODER})")
     q.add_argument("--kin-config", default=None, help="kin TOML (default: the shipped tuned one)")
