@@ -645,7 +645,8 @@ def test_student_config_rejects_unknown_fields():
                             REPO / "configs" / "student_replay.toml", REPO / "configs" / "student_replay_all.toml",
                             REPO / "configs" / "student_replay_x4.toml", REPO / "configs" / "student_wide.toml",
                             REPO / "configs" / "student_wider.toml", REPO / "configs" / "student_all.toml",
-                            REPO / "configs" / "student_all_run.toml", REPO / "configs" / "student_walk_run.toml"],
+                            REPO / "configs" / "student_all_run.toml", REPO / "configs" / "student_walk_run.toml",
+                            REPO / "configs" / "student_soup.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -756,6 +757,14 @@ def test_student_configs_load(path):
         for k in ("out_dir", "keep_checkpoints", "seed_checkpoint"):
             warm["run"].pop(k)
         assert walk == warm
+    if path.stem == "student_soup":  # the default (a weight soup) continued with its newer parent's recipe, own folder
+        walk = load_config(REPO / "configs" / "student_walk_run.toml", cls=StudentConfig).to_dict()
+        soup = cfg.to_dict()
+        assert soup["run"].pop("out_dir") == "runs/student_soup" and walk["run"].pop("out_dir") == "runs/student_walk_run"
+        seed = soup["run"].pop("seed_checkpoint")
+        assert seed == "policies/default/checkpoint.pt" and (REPO / seed).is_file()  # the runtime's default bundle
+        walk["run"].pop("seed_checkpoint")
+        assert soup == walk
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
@@ -990,6 +999,20 @@ def test_kept_snapshots_average_into_a_bundle(tmp_path):
         cli_main(["export", "student", "--run", cfg.run.out_dir, "--out", str(out), "--average-from", "1000"])
     with pytest.raises(ValueError, match="no checkpoints"):
         average_checkpoints([])
+    # --average: named checkpoint files (a weight soup, e.g. a bundle's and a continuation's), the last one's
+    # normalisers; the manifest names the sources
+    soup = tmp_path / "soup_bundle"
+    assert cli_main(["export", "student", "--out", str(soup), "--average", str(snaps[0]), str(snaps[2])]) == 0
+    ck = torch.load(soup / "checkpoint.pt", weights_only=False)
+    assert torch.allclose(ck["model"][w], (cks[0]["model"][w] + cks[2]["model"][w]) / 2, atol=1e-7)
+    assert torch.equal(ck["model"]["obs_norm.mean"], cks[2]["model"]["obs_norm.mean"])
+    man = json.loads((soup / "manifest.json").read_text())
+    assert man["metrics"]["weights_averaged_from"] == [str(snaps[0]), str(snaps[2])]
+    assert man["metrics"]["weights_averaged_over_steps"] == [steps[0], steps[2]]
+    with pytest.raises(SystemExit, match="not both"):
+        cli_main(["export", "student", "--out", str(soup), "--average", str(snaps[0]), "--average-from", "0"])
+    with pytest.raises(SystemExit, match="not found"):
+        cli_main(["export", "student", "--out", str(soup), "--average", str(snaps[0]), str(tmp_path / "nope.pt")])
 
 
 @needs_encoder

@@ -154,15 +154,27 @@ def _train_streams(args) -> int:
 def _export_student(args) -> int:
     from .student import export_from_checkpoint, run_snapshots
     average = None
+    metrics = json.loads(Path(args.metrics).read_text()) if args.metrics else None
+    if args.average and args.average_from is not None:
+        raise SystemExit("give --average (checkpoint files) or --average-from (the run's snapshots), not both")
+    if args.average:
+        average = [Path(a) for a in args.average]
+        for a in average:
+            if not a.is_file():
+                raise SystemExit(f"--average: checkpoint not found: {a}")
+        # the sources are named in the manifest: the steps alone do not say which runs they came from
+        metrics = {**(metrics or {}), "weights_averaged_from": [str(a) for a in average]}
     if args.average_from is not None:
         average = run_snapshots(args.run, int(round(args.average_from * 1e6)))
         if not average:
             raise SystemExit(f"no snapshots at or after {args.average_from} M steps in {Path(args.run) / 'snapshots'} "
                              "(the run keeps them with run.keep_checkpoints = true)")
-    folder = export_from_checkpoint(Path(args.run) / "checkpoint.pt", args.out,
-                                    json.loads(Path(args.metrics).read_text()) if args.metrics else None,
-                                    average=average)
-    print(f"exported {folder}" + (f" (the average of {len(average)} snapshots)" if average else ""))
+    base = average[-1] if args.average else Path(args.run) / "checkpoint.pt"
+    try:
+        folder = export_from_checkpoint(base, args.out, metrics, average=average)
+    except ValueError as exc:  # checkpoints of other shapes than the last one's
+        raise SystemExit(str(exc)) from None
+    print(f"exported {folder}" + (f" (the average of {len(average)} checkpoints)" if average else ""))
     return 0
 
 
@@ -209,6 +221,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--metrics", default=None, help="JSON of metrics to embed in the manifest")
     e.add_argument("--average-from", type=float, default=None, metavar="M",
                    help="export the average of the run's snapshots (run.keep_checkpoints) from M million steps on")
+    e.add_argument("--average", nargs="+", default=None, metavar="CHECKPOINT",
+                   help="export the uniform average of these checkpoints' weights instead of --run's (a weight soup of "
+                        "one lineage, e.g. a bundle's checkpoint.pt and a continuation's; normalisers, counters and "
+                        "config are the last one's)")
     e.set_defaults(func=_export_student)
 
     ev = sub.add_parser("eval", help="evaluate policies")

@@ -113,7 +113,7 @@ STUDENT_README = """# policies/default — the visual-to-action student (V2A)
   training config, reward weights, steps, the teacher it was distilled from and metrics.
 - `checkpoint.pt`: a slim resumable checkpoint (weights, normalisers, discriminator, counters, RNG; no
   optimiser state): `physhmr train student --config CONFIG --resume`, with a config whose
-  `run.seed_checkpoint` is this file (for `policies/default`: `configs/student_tilt2.toml`), continues from
+  `run.seed_checkpoint` is this file (for `policies/default`: `configs/student_soup.toml`), continues from
   it.  `train_log.csv`: the run's log.
 
 **Licence of the weights:** trained on the Bandai-Namco-Research-Motiondataset (CC BY-NC 4.0,
