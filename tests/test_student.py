@@ -646,7 +646,7 @@ def test_student_config_rejects_unknown_fields():
                             REPO / "configs" / "student_replay_x4.toml", REPO / "configs" / "student_wide.toml",
                             REPO / "configs" / "student_wider.toml", REPO / "configs" / "student_all.toml",
                             REPO / "configs" / "student_all_run.toml", REPO / "configs" / "student_walk_run.toml",
-                            REPO / "configs" / "student_soup.toml"],
+                            REPO / "configs" / "student_soup.toml", REPO / "configs" / "student_walk_causal.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -757,6 +757,17 @@ def test_student_configs_load(path):
         for k in ("out_dir", "keep_checkpoints", "seed_checkpoint"):
             warm["run"].pop(k)
         assert walk == warm
+    if path.stem == "student_walk_causal":  # the warm control distilled from a third teacher: only that, folder, snapshots
+        warm = load_config(REPO / "configs" / "student_control_warm.toml", cls=StudentConfig).to_dict()
+        ct = cfg.to_dict()
+        assert ct["student"].pop("teacher_checkpoint") == "policies/teacher_graft_causal/checkpoint.pt"
+        assert (REPO / cfg.student.teacher_checkpoint).is_file() and not cfg.student.teacher_causal
+        warm["student"].pop("teacher_checkpoint")
+        assert ct["run"].pop("out_dir") == "runs/student_walk_causal" and ct["run"].pop("keep_checkpoints")
+        assert ct["run"].pop("seed_checkpoint") == warm["run"].pop("seed_checkpoint") == "policies/student_graft/checkpoint.pt"
+        for k in ("out_dir", "keep_checkpoints"):
+            warm["run"].pop(k)
+        assert ct == warm
     if path.stem == "student_soup":  # the default (a weight soup) continued with its newer parent's recipe, own folder
         walk = load_config(REPO / "configs" / "student_walk_run.toml", cls=StudentConfig).to_dict()
         soup = cfg.to_dict()
