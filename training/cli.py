@@ -159,9 +159,6 @@ def _export_student(args) -> int:
         raise SystemExit("give --average (checkpoint files) or --average-from (the run's snapshots), not both")
     if args.average:
         average = [Path(a) for a in args.average]
-        for a in average:
-            if not a.is_file():
-                raise SystemExit(f"--average: checkpoint not found: {a}")
         # the sources are named in the manifest: the steps alone do not say which runs they came from
         metrics = {**(metrics or {}), "weights_averaged_from": [str(a) for a in average]}
     if args.average_from is not None:
@@ -172,7 +169,7 @@ def _export_student(args) -> int:
     base = average[-1] if args.average else Path(args.run) / "checkpoint.pt"
     try:
         folder = export_from_checkpoint(base, args.out, metrics, average=average)
-    except ValueError as exc:  # checkpoints of other shapes than the last one's
+    except (FileNotFoundError, ValueError) as exc:  # read_checkpoint names a missing file; other shapes than the last
         raise SystemExit(str(exc)) from None
     print(f"exported {folder}" + (f" (the average of {len(average)} checkpoints)" if average else ""))
     return 0
