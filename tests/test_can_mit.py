@@ -13,6 +13,8 @@ from physhmr.drivers.can_mit import (ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, SET_ZERO
 from physhmr.drivers.fake_can import FakeMitBus, fake_motors_for
 from physhmr.drivers.rig import MitModel, bundled_rig, load_rig
 
+pytestmark = pytest.mark.realtime  # drives the fakes in real time (tests/conftest.py: a loaded host)
+
 DM4310 = MitModel("DM4310", p_max=12.5, v_max=30.0, t_max=10.0, kp_max=500.0, kd_max=5.0)
 _ch = itertools.count()
 

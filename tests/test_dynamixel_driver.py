@@ -12,6 +12,8 @@ from physhmr.drivers.dynamixel import DynamixelDriver
 from physhmr.drivers.fake_dynamixel import FakeDynamixelBus
 from physhmr.drivers.rig import bundled_rig, load_rig
 
+pytestmark = pytest.mark.realtime  # drives the fakes in real time (tests/conftest.py: a loaded host)
+
 
 @pytest.fixture
 def rig():

@@ -8,6 +8,8 @@ from physhmr.drivers import dynamixel_tables as dxt
 from physhmr.drivers.dynamixel import MonotonicPortHandler, StuffingPacketHandler
 from physhmr.drivers.fake_dynamixel import FakeDynamixelBus
 
+pytestmark = pytest.mark.realtime  # drives the fakes in real time (tests/conftest.py: a loaded host)
+
 
 def hx(s: str) -> bytes:
     return bytes.fromhex(s)
@@ -46,10 +48,17 @@ def test_byte_stuffing():
     assert dxt.crc16(pkt[:-2]) == pkt[-2] | (pkt[-1] << 8)
 
 
+# The fake answers from a thread of this process; on a loaded, shared host (CI) a reply can take
+# longer than the driver's 8 ms margin for a servo on the wire.  These tests check bytes and status
+# codes, not timing, so their port waits up to a second (timeouts are tested in test_dynamixel_driver
+# and test_hardware_e2e).
+LOADED_HOST_MARGIN_MS = 1000.0
+
+
 @pytest.fixture
 def bus():
     fake = FakeDynamixelBus({1: "XM430-W350", 2: "XM430-W210"}, baud=1_000_000).start()
-    port = MonotonicPortHandler(fake.port)
+    port = MonotonicPortHandler(fake.port, margin_ms=LOADED_HOST_MARGIN_MS)
     assert port.openPort()
     yield fake, port, StuffingPacketHandler()
     port.closePort()
@@ -136,7 +145,7 @@ def test_fake_transfer_time_follows_baud():
     import time
     for baud, lo_ms in ((57600, 2 * 14 * 10 / 57600 * 1e3), (1_000_000, 0.0)):
         fake = FakeDynamixelBus({1: "XM430-W350"}, baud=baud).start()
-        port = MonotonicPortHandler(fake.port)
+        port = MonotonicPortHandler(fake.port, margin_ms=LOADED_HOST_MARGIN_MS)  # lower bounds only
         port.openPort()
         port.baudrate = baud
         port.tx_time_per_byte = 10_000.0 / baud

@@ -24,6 +24,8 @@ from physhmr.drivers.synthetic import SyntheticMotion
 from physhmr.drivers.rig import load_rig
 from physhmr.drivers.testing import rig_variant
 
+pytestmark = pytest.mark.realtime  # drives the fakes in real time (tests/conftest.py: a loaded host)
+
 RAMP_S = 0.5
 # This machine's 2 cores are shared (load average ~4 while tests run): the bundled rigs' 100 ms
 # staleness/watchdog budgets are for a dedicated host.  The tests keep every mechanism and scale
@@ -129,40 +131,57 @@ def _tracking_run(name):
         assert not any(s.torque for s in fake.servos.values())
 
 
+def _usable(rc, fake, T, t_after):
+    """Per joint: the motor-log samples where tracking can be judged, and the log itself.
+
+    A loaded host can stall the process for hundreds of ms (the rig then holds, as it should);
+    tracking is judged where commands flowed: drop 0.3 s after any gap of > 4 cycles (runtime
+    frames or motor commands), the test's own 30 Hz loop included."""
+    out = []
+    for i in range(len(rc.rig.joints)):
+        t, pos, _ = motor_log(rc, fake, i)
+        near_gap = stalled(t, t, 4.0 / rc.rig.rate_hz) | stalled(t, T, 2.5 / 30.0)
+        out.append(((t > t_after) & (t < T[-1]) & ~near_gap, t, pos))
+    return out
+
+
 def _tracking_checks(rc, fake, name):
     motion = SyntheticMotion(freq_hz=0.2)
     rc.update(motion.frame(0.0))
     st = rc.start()
     assert st.ok, st.faults
     hist = drive(rc, motion, RAMP_S + 3.0)
-    st = rc.status()
-    assert st.state in ("active", "ramp", "hold") and not st.estopped, st.summary()  # nothing latched
-    T = np.array([h[0] for h in hist])
+    t_after = hist[0][0] + RAMP_S + 0.3
+    # judged on 1.6 s' worth of usable motor samples per joint; a loaded host (a shared CI machine)
+    # leaves fewer in 3 s, so the run goes on, 3 s at a time, until it has them (at most 9 s more)
+    need = int(1.6 * rc.rig.rate_hz)
+    for _ in range(4):
+        st = rc.status()
+        assert st.state in ("active", "ramp", "hold") and not st.estopped, st.summary()  # nothing latched
+        T = np.array([h[0] for h in hist])
+        usable = _usable(rc, fake, T, t_after)
+        n_usable = min(int(sel.sum()) for sel, _, _ in usable)
+        if n_usable >= need:
+            break
+        drive(rc, motion, 3.0, t_offset=len(hist) / 30.0, hist=hist)
+    else:
+        raise HostStalled(f"host stalled too often to judge tracking ({name}: {n_usable} usable samples "
+                          f"in {T[-1] - t_after:.1f} s, {need} needed)")
     Q = np.array([h[1] for h in hist])
-    t_after = T[0] + RAMP_S + 0.3
     rms = []
-    for i in range(len(rc.rig.joints)):
-        t, pos, _ = motor_log(rc, fake, i)
-        # a loaded host can stall the process for hundreds of ms (the rig then holds, as it should);
-        # tracking is judged where commands flowed: drop 0.3 s after any gap of > 4 cycles
-        # (runtime frames or motor commands), the test's own 30 Hz loop included
-        near_gap = stalled(t, t, 4.0 / rc.rig.rate_hz) | stalled(t, T, 2.5 / 30.0)
-        window = (t > t_after) & (t < T[-1])
-        sel = window & ~near_gap
-        if sel.sum() < 0.6 * window.sum() or window.sum() < 0.5 * 3.0 * rc.rig.rate_hz:
-            raise HostStalled(f"host stalled too often to judge tracking ({name}: {sel.sum()} of "
-                              f"{window.sum()} samples usable)")
+    for i, (sel, t, pos) in enumerate(usable):
         err = pos[sel] - np.interp(t[sel], T, Q[:, i])
         rms.append(math.degrees(math.sqrt(np.mean(err ** 2))))
     assert max(rms) < 3.0, dict(zip(rc.rig.joint_names, np.round(rms, 2)))
     check_velocity_clamp(rc, fake, T[0])
     # a jump in the target (the avatar teleports to another phase) is slewed at max velocity
-    drive(rc, motion, 0.1, t_offset=RAMP_S + 3.0)
+    t_end = len(hist) / 30.0
+    drive(rc, motion, 0.1, t_offset=t_end)
     t_jump = time.monotonic()
     jump = {"L_Knee_y": 1.0, "R_Knee_y": 1.0, "L_Shoulder_x": 0.7, "R_Shoulder_x": -0.7, "L_Elbow_z": -0.6,
             "R_Elbow_z": 0.6, "Neck_z": 0.6}
     for k in range(24):  # 0.8 s holding a pose far from the current one
-        rc.update(motion.frame(RAMP_S + 3.1, offsets=jump))
+        rc.update(motion.frame(t_end + 0.1, offsets=jump))
         time.sleep(1 / 30)
     assert check_velocity_clamp(rc, fake, t_jump)
     assert rc.status().state != "safe"

@@ -9,6 +9,8 @@ from physhmr.drivers import dynamixel_tables as dxt
 from physhmr.drivers.rig import RigConfigError, bundled_rig, load_rig
 from physhmr.drivers.testing import rig_dict
 
+pytestmark = pytest.mark.realtime  # drives the fakes in real time (tests/conftest.py: a loaded host)
+
 
 def test_check_passes_on_fakes(capsys):
     for name in ("upper_body_dynamixel", "legs_can_mit"):
