@@ -646,7 +646,8 @@ def test_student_config_rejects_unknown_fields():
                             REPO / "configs" / "student_replay_x4.toml", REPO / "configs" / "student_wide.toml",
                             REPO / "configs" / "student_wider.toml", REPO / "configs" / "student_all.toml",
                             REPO / "configs" / "student_all_run.toml", REPO / "configs" / "student_walk_run.toml",
-                            REPO / "configs" / "student_soup.toml", REPO / "configs" / "student_walk_causal.toml"],
+                            REPO / "configs" / "student_soup.toml", REPO / "configs" / "student_walk_causal.toml",
+                            REPO / "configs" / "student_mirror_run.toml", REPO / "configs" / "student_graft_run.toml"],
                          ids=lambda p: p.stem)
 def test_student_configs_load(path):
     cfg = load_config(path, cls=StudentConfig)
@@ -776,6 +777,19 @@ def test_student_configs_load(path):
         assert seed == "policies/default/checkpoint.pt" and (REPO / seed).is_file()  # the runtime's default bundle
         walk["run"].pop("seed_checkpoint")
         assert soup == walk
+    if path.stem in ("student_mirror_run", "student_graft_run"):  # walk_run's recipe on other motion, own folder
+        walk = load_config(REPO / "configs" / "student_walk_run.toml", cls=StudentConfig).to_dict()
+        other = cfg.to_dict()
+        assert other["run"].pop("out_dir") == f"runs/{path.stem}" and walk["run"].pop("out_dir")
+        seed = other["run"].pop("seed_checkpoint")
+        assert seed == "policies/student_graft/checkpoint.pt" and (REPO / seed).is_file()  # walk_run's own start
+        walk["run"].pop("seed_checkpoint")
+        if path.stem == "student_mirror_run":
+            assert other["run"].pop("mirror") and not walk["run"].pop("mirror")
+        else:
+            assert (other["run"].pop("graft_arms"), walk["run"].pop("graft_arms")) == (400, 200)
+            assert (other["env"].pop("graft_share_max"), walk["env"].pop("graft_share_max")) == (0.4, 0.25)
+        assert other == walk
     if path.stem == "student_runtime_start":  # the committed student's line, a share of runtime placements
         base = load_config(REPO / "configs" / "student.toml", cls=StudentConfig)
         assert cfg.student.runtime_reset == 0.3 and base.student.runtime_reset == 0.0
