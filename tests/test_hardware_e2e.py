@@ -155,7 +155,7 @@ def _tracking_checks(rc, fake, name):
     # judged on 1.6 s' worth of usable motor samples per joint; a loaded host (a shared CI machine)
     # leaves fewer in 3 s, so the run goes on, 3 s at a time, until it has them (at most 9 s more)
     need = int(1.6 * rc.rig.rate_hz)
-    for _ in range(4):
+    for extra in range(4):
         st = rc.status()
         assert st.state in ("active", "ramp", "hold") and not st.estopped, st.summary()  # nothing latched
         T = np.array([h[0] for h in hist])
@@ -163,10 +163,10 @@ def _tracking_checks(rc, fake, name):
         n_usable = min(int(sel.sum()) for sel, _, _ in usable)
         if n_usable >= need:
             break
+        if extra == 3:
+            raise HostStalled(f"host stalled too often to judge tracking ({name}: {n_usable} usable samples "
+                              f"in {T[-1] - t_after:.1f} s, {need} needed)")
         drive(rc, motion, 3.0, t_offset=len(hist) / 30.0, hist=hist)
-    else:
-        raise HostStalled(f"host stalled too often to judge tracking ({name}: {n_usable} usable samples "
-                          f"in {T[-1] - t_after:.1f} s, {need} needed)")
     Q = np.array([h[1] for h in hist])
     rms = []
     for i, (sel, t, pos) in enumerate(usable):
